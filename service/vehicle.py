@@ -1,0 +1,210 @@
+"""Vehicle files (``schemas/vehicles/*.toml``): load, validate, and derive the allocator's numbers.
+
+A vehicle file holds angles in degrees (keys ending ``_deg``); everything returned here is SI and radians.
+Validation happens once, here, at the boundary: a bad file raises :class:`VehicleFileError` naming the key
+and the value, and nothing downstream re-checks it.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_VEHICLE = Path(__file__).resolve().parent.parent / "schemas" / "vehicles" / "x40a.toml"
+MAX_SURFACES = 8  # the wire carries at most eight surfaces (DESIGN.md §5)
+SURFACE_GROUPS = ("wing", "tail", "body")  # the W, T, B columns of the paper's tables
+
+
+class VehicleFileError(ValueError):
+    """A vehicle file that cannot be used; the message names the key and the offending value."""
+
+
+@dataclass(frozen=True)
+class Surface:
+    """One control surface with its second-order actuator (paper eq. 6)."""
+
+    name: str
+    group: str
+    min_rad: float
+    max_rad: float
+    rate_max_rad_s: float
+    preferred_rad: float
+    zeta: float
+    omega_n_rad_s: float
+    cl_per_rad: float
+    cm_per_rad: float
+    cn_per_rad: float
+    cm_quadratic_per_rad2: float
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """A validated vehicle: mass properties, geometry, nominal flight condition, aero, surfaces in order."""
+
+    name: str
+    description: str
+    mass_kg: float
+    inertia_kg_m2: np.ndarray  # (3, 3)
+    span_m: float
+    area_m2: float
+    chord_m: float
+    dynamic_pressure_pa: float
+    speed_m_s: float
+    alpha_rad: float
+    aero: dict
+    deflection_falloff_rad: float
+    surfaces: tuple[Surface, ...]
+
+    @property
+    def m(self) -> int:
+        """Number of surfaces."""
+        return len(self.surfaces)
+
+    def _column(self, field: str) -> np.ndarray:
+        return np.array([getattr(s, field) for s in self.surfaces], dtype=float)
+
+    @property
+    def lower_rad(self) -> np.ndarray:
+        return self._column("min_rad")
+
+    @property
+    def upper_rad(self) -> np.ndarray:
+        return self._column("max_rad")
+
+    @property
+    def rate_max_rad_s(self) -> np.ndarray:
+        return self._column("rate_max_rad_s")
+
+    @property
+    def preferred_rad(self) -> np.ndarray:
+        return self._column("preferred_rad")
+
+    @property
+    def zeta(self) -> np.ndarray:
+        return self._column("zeta")
+
+    @property
+    def omega_n_rad_s(self) -> np.ndarray:
+        return self._column("omega_n_rad_s")
+
+    def moment_derivatives(self, dynamic_pressure_pa: float | None = None) -> np.ndarray:
+        """∂[L M N]/∂δ in N·m/rad, (3, m): q̄·S·[b·Cl_δ; c̄·Cm_δ; b·Cn_δ]."""
+        qbar = self.dynamic_pressure_pa if dynamic_pressure_pa is None else dynamic_pressure_pa
+        coeffs = np.vstack([self._column("cl_per_rad") * self.span_m,
+                            self._column("cm_per_rad") * self.chord_m,
+                            self._column("cn_per_rad") * self.span_m])
+        return qbar * self.area_m2 * coeffs
+
+    def effectiveness(self, dynamic_pressure_pa: float | None = None) -> np.ndarray:
+        """Linear control effectiveness G = I⁻¹ ∂G_δ/∂δ in rad/s² per rad, (3, m) (paper eq. 1 and 3)."""
+        return np.linalg.solve(self.inertia_kg_m2, self.moment_derivatives(dynamic_pressure_pa))
+
+    def with_actuators(self, zeta: float, omega_n_rad_s: dict[str, float]) -> "Vehicle":
+        """The same vehicle with every actuator's ζ and a natural frequency per group (the paper's tables)."""
+        unknown = set(omega_n_rad_s) - set(SURFACE_GROUPS)
+        if unknown:
+            raise ValueError(f"unknown surface group(s) {sorted(unknown)}; expected {SURFACE_GROUPS}")
+        surfaces = tuple(replace(s, zeta=float(zeta), omega_n_rad_s=float(omega_n_rad_s.get(s.group, s.omega_n_rad_s)))
+                         for s in self.surfaces)
+        return replace(self, surfaces=surfaces)
+
+
+_SECTIONS = {
+    "vehicle": {"name": str, "description": str},
+    "mass": {"mass_kg": "positive", "ixx_kg_m2": "positive", "iyy_kg_m2": "positive", "izz_kg_m2": "positive",
+             "ixz_kg_m2": "number"},
+    "geometry": {"span_m": "positive", "area_m2": "positive", "chord_m": "positive"},
+    "flight_condition": {"dynamic_pressure_pa": "positive", "speed_m_s": "positive", "alpha_deg": "number"},
+    "aero": {k: "number" for k in ("cm_alpha", "cm_q", "cl_beta", "cl_p", "cl_r", "cn_beta", "cn_r", "cn_p",
+                                   "cy_beta", "cl_alpha_lift")},
+    "truth": {"deflection_falloff_deg": "positive"},
+}
+_SURFACE_KEYS = {"name": str, "group": str, "min_deg": "number", "max_deg": "number", "rate_max_deg_s": "positive",
+                 "preferred_deg": "number", "zeta": "positive", "omega_n_rad_s": "positive", "cl_per_rad": "number",
+                 "cm_per_rad": "number", "cn_per_rad": "number", "cm_quadratic_per_rad2": "number"}
+
+
+def _checked(table: dict, spec: dict, where: str) -> dict:
+    """Refuse unknown and missing keys and values of the wrong kind, naming ``where.key`` and the value."""
+    unknown = sorted(set(table) - set(spec))
+    if unknown:
+        raise VehicleFileError(f"{where}: unknown key(s) {unknown}; expected {sorted(spec)}")
+    for key, kind in spec.items():
+        if key not in table:
+            raise VehicleFileError(f"{where}.{key}: missing")
+        value = table[key]
+        if kind is str:
+            if not isinstance(value, str) or not value:
+                raise VehicleFileError(f"{where}.{key} = {value!r}: expected a non-empty string")
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise VehicleFileError(f"{where}.{key} = {value!r}: expected a finite number")
+        if kind == "positive" and value <= 0:
+            raise VehicleFileError(f"{where}.{key} = {value!r}: must be > 0")
+    return table
+
+
+def _surface(table: dict, where: str) -> Surface:
+    t = _checked(table, _SURFACE_KEYS, where)
+    if t["group"] not in SURFACE_GROUPS:
+        raise VehicleFileError(f"{where}.group = {t['group']!r}: expected one of {SURFACE_GROUPS}")
+    if not t["min_deg"] < t["max_deg"]:
+        raise VehicleFileError(f"{where}.min_deg = {t['min_deg']!r}: must be below max_deg = {t['max_deg']!r}")
+    if not t["min_deg"] <= t["preferred_deg"] <= t["max_deg"]:
+        raise VehicleFileError(f"{where}.preferred_deg = {t['preferred_deg']!r}: outside "
+                               f"[{t['min_deg']}, {t['max_deg']}]")
+    rad = math.radians
+    return Surface(name=t["name"], group=t["group"], min_rad=rad(t["min_deg"]), max_rad=rad(t["max_deg"]),
+                   rate_max_rad_s=rad(t["rate_max_deg_s"]), preferred_rad=rad(t["preferred_deg"]),
+                   zeta=float(t["zeta"]), omega_n_rad_s=float(t["omega_n_rad_s"]),
+                   cl_per_rad=float(t["cl_per_rad"]), cm_per_rad=float(t["cm_per_rad"]),
+                   cn_per_rad=float(t["cn_per_rad"]), cm_quadratic_per_rad2=float(t["cm_quadratic_per_rad2"]))
+
+
+def parse_vehicle(data: dict, source: str = "<vehicle>") -> Vehicle:
+    """Validate a parsed vehicle file and build a :class:`Vehicle` (degrees converted to radians)."""
+    unknown = sorted(set(data) - set(_SECTIONS) - {"surface"})
+    if unknown:
+        raise VehicleFileError(f"{source}: unknown section(s) {unknown}")
+    sec = {}
+    for name, spec in _SECTIONS.items():
+        if not isinstance(data.get(name), dict):
+            raise VehicleFileError(f"{source}: missing section [{name}]")
+        sec[name] = _checked(data[name], spec, f"{source}: {name}")
+    surfaces_raw = data.get("surface")
+    if not isinstance(surfaces_raw, list) or not surfaces_raw:
+        raise VehicleFileError(f"{source}: no [[surface]] entries")
+    if len(surfaces_raw) > MAX_SURFACES:
+        raise VehicleFileError(f"{source}: {len(surfaces_raw)} surfaces; at most {MAX_SURFACES} are supported")
+    surfaces = tuple(_surface(s, f"{source}: surface[{i}]") for i, s in enumerate(surfaces_raw))
+    names = [s.name for s in surfaces]
+    if len(set(names)) != len(names):
+        raise VehicleFileError(f"{source}: surface names repeat: {names}")
+    m = sec["mass"]
+    inertia = np.array([[m["ixx_kg_m2"], 0.0, -m["ixz_kg_m2"]],
+                        [0.0, m["iyy_kg_m2"], 0.0],
+                        [-m["ixz_kg_m2"], 0.0, m["izz_kg_m2"]]], dtype=float)
+    if np.any(np.linalg.eigvalsh(inertia) <= 0):
+        raise VehicleFileError(f"{source}: mass.ixz_kg_m2 = {m['ixz_kg_m2']!r}: inertia not positive definite")
+    fc, geo = sec["flight_condition"], sec["geometry"]
+    return Vehicle(name=sec["vehicle"]["name"], description=sec["vehicle"]["description"], mass_kg=float(m["mass_kg"]),
+                   inertia_kg_m2=inertia, span_m=float(geo["span_m"]), area_m2=float(geo["area_m2"]),
+                   chord_m=float(geo["chord_m"]), dynamic_pressure_pa=float(fc["dynamic_pressure_pa"]),
+                   speed_m_s=float(fc["speed_m_s"]), alpha_rad=math.radians(fc["alpha_deg"]),
+                   aero={k: float(v) for k, v in sec["aero"].items()},
+                   deflection_falloff_rad=math.radians(sec["truth"]["deflection_falloff_deg"]), surfaces=surfaces)
+
+
+def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> Vehicle:
+    """Read and validate a vehicle TOML file; raise :class:`VehicleFileError` with the key and value at fault."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise VehicleFileError(f"{path}: no such vehicle file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise VehicleFileError(f"{path}: not valid TOML: {err}") from None
+    return parse_vehicle(data, str(path))
