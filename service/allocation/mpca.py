@@ -1,0 +1,133 @@
+"""MPCA: model-predictive dynamic control allocation (paper §III, eq. 8-20).
+
+Each step runs a fixed pipeline:
+
+1. actuator state x_k: the measured one, else the model's prediction from the last command (eq. 7);
+2. failures applied to G and the limits (``effectiveness.py``);
+3. target calculation from the carried reference state x^r_0 and the preview (``target.py``, eq. 11-13);
+4. tracking MPC of that target from x_k (``tracking.py``, eq. 17-20); command u_k = ū_0 + u^r_0;
+5. carry x^r_1 as the next step's x^r_0 (eq. 10) and predict x_{k+1} for the next step's estimate.
+
+Both QPs are built once and updated; each has its own back end (OSQP by default, or the cvxpy reference).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .actuator import ActuatorModel
+from .effectiveness import FailureSet, apply_failures, axis_scale, validate_failure
+from .horizon import preview_horizon
+from .limits import saturation_flags
+from .qp import OsqpSolver
+from .settings import MPCASettings
+from .target import TargetProblem
+from .tracking import TrackingProblem
+from .types import AllocationResult, Demand, Failure, FailureKind, SolveStatus
+
+_WORST_FIRST = (SolveStatus.FAILED, SolveStatus.TIME_LIMIT, SolveStatus.MAX_ITER, SolveStatus.INACCURATE,
+                SolveStatus.SOLVED)
+
+
+@dataclass(frozen=True)
+class MPCAState:
+    """What MPCA carries from one step to the next (besides the solvers' warm starts)."""
+
+    reference_state: np.ndarray | None  # x^r_0 for the next step (eq. 10); None before the first step
+    state_estimate: np.ndarray          # the model's prediction of x_{k+1}, used when no measurement comes
+    last_command: np.ndarray
+    failures: FailureSet = FailureSet()
+
+
+class MPCA:
+    """Two-stage MPC allocator. ``solver_factory()`` makes one back end per QP (default :class:`OsqpSolver`)."""
+
+    method = "mpca"
+
+    def __init__(self, vehicle, settings: MPCASettings = MPCASettings(), solver_factory=None):
+        self.vehicle = vehicle
+        self.settings = settings
+        self.model = ActuatorModel.from_vehicle(vehicle, settings.dt_s)
+        self.target = TargetProblem(self.model, settings.horizon, settings.target)
+        self.tracking = TrackingProblem(self.model, settings.horizon, settings.tracking)
+        make = solver_factory if solver_factory is not None else (lambda: OsqpSolver(settings.osqp))
+        self.target_solver, self.tracking_solver = make(), make()
+        self._terminal_failures = None
+        self.reset()
+
+    def reset(self, actuator_state: np.ndarray | None = None) -> None:
+        """Start afresh (a new run): surfaces at rest at their preferred deflections unless told otherwise."""
+        m = self.vehicle.m
+        x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
+        self.state = MPCAState(reference_state=None, state_estimate=np.array(x, dtype=float),
+                               last_command=np.array(x[:m], dtype=float))
+        self.last_target = self.last_tracking = None  # the last usable QPSolutions: warm starts, diagnostics
+
+    def set_failure(self, failure: Failure) -> None:
+        validate_failure(failure, self.vehicle.m)
+        self.state = replace(self.state, failures=self.state.failures.with_failure(failure))
+
+    def _reference_start(self, x_k: np.ndarray, x_lower: np.ndarray, x_upper: np.ndarray) -> np.ndarray:
+        """x^r_0: carried from the last step (or x_k at the first), projected onto the present limits so that a
+        surface that has just failed starts its reference where it now must be; failed surfaces at rest."""
+        carried = x_k if self.state.reference_state is None else self.state.reference_state
+        start = np.clip(carried, x_lower, x_upper)
+        m = self.vehicle.m
+        for f in self.state.failures.failures:
+            if f.kind in (FailureKind.LOCKED, FailureKind.FLOATING):
+                start[f.surface] = np.clip(x_k[f.surface], x_lower[f.surface], x_upper[f.surface])
+                start[m + f.surface] = 0.0
+        return start
+
+    def step(self, demand: Demand) -> AllocationResult:
+        v, model, N = self.vehicle, self.model, self.settings.horizon
+        x_k = demand.actuator_state if demand.actuator_state is not None else self.state.state_estimate
+        failures = self.state.failures
+        g, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, failures, x_k[:v.m])
+        x_lower = np.concatenate([lower, -model.rate_max_rad_s])
+        x_upper = np.concatenate([upper, model.rate_max_rad_s])
+        x_r0 = self._reference_start(x_k, x_lower, x_upper)
+        reference = preview_horizon(demand.y_des, demand.preview, N)
+        scale = axis_scale(g)
+
+        preferred = self.target.preferred_input(g, lower, upper, x_r0, reference, v.preferred_rad)
+        changed = self.target.update(g, scale, lower, upper, x_r0, reference, preferred)
+        warm = None if self.last_target is None else self.target.warm_start(self.last_target.z, self.last_target.y)
+        target = self.target_solver.solve(self.target.qp, changed, warm)
+        if target.status == SolveStatus.FAILED:
+            return self._hold(demand, g, lower, upper, target.status, target.iterations)
+        self.last_target = target
+        u_ref, x_ref = self.target.unpack(target.z)
+
+        refresh = failures != self._terminal_failures
+        self._terminal_failures = failures
+        changed = self.tracking.update(g, scale, lower, upper, x_k - x_r0, x_ref, u_ref, x_lower, x_upper,
+                                       refresh)
+        warm = None if self.last_tracking is None else self.tracking.warm_start(self.last_tracking.z,
+                                                                                 self.last_tracking.y)
+        tracking = self.tracking_solver.solve(self.tracking.qp, changed, warm)
+        iterations = target.iterations + tracking.iterations
+        status = min(target.status, tracking.status, key=_WORST_FIRST.index)
+        if status == SolveStatus.FAILED:
+            return self._hold(demand, g, lower, upper, status, iterations)
+        self.last_tracking = tracking
+
+        command = np.clip(self.tracking.first_input(tracking.z) + u_ref[0], lower, upper)
+        x_next = model.predict(x_k, command)
+        self.state = replace(self.state, reference_state=x_ref[0], state_estimate=x_next, last_command=command)
+        return AllocationResult(
+            command_rad=command, unallocated=reference[0] - g @ x_next[:v.m],
+            saturation=saturation_flags(command, lower, upper, x_next[v.m:], -model.rate_max_rad_s,
+                                        model.rate_max_rad_s),
+            status=status, iterations=iterations, method=self.method)
+
+    def _hold(self, demand: Demand, g, lower, upper, status: SolveStatus, iterations: int) -> AllocationResult:
+        """No usable solution: hold the last command (within the present limits); warm starts are dropped."""
+        command = np.clip(self.state.last_command, lower, upper)
+        x_k = demand.actuator_state if demand.actuator_state is not None else self.state.state_estimate
+        self.state = replace(self.state, state_estimate=self.model.predict(x_k, command), last_command=command)
+        self.last_target = self.last_tracking = None
+        return AllocationResult(command_rad=command, unallocated=demand.y_des - g @ command,
+                                saturation=saturation_flags(command, lower, upper), status=SolveStatus.FAILED,
+                                iterations=iterations, method=self.method)

@@ -1,0 +1,142 @@
+"""MPCA stage 2, model-predictive tracking of the target (paper §III.D, eq. 17-20).
+
+On the error system x̄ = x − x^r, ū = u − u^r (eq. 9):
+
+.. math::
+
+    \\min\\; \\sum_{i=1}^{N−1} x̄_i^T Q_i x̄_i + x̄_N^T Ψ x̄_N + \\sum_{i=0}^{N−1} ū_i^T R ū_i
+    + ε^T S ε \\quad (17, 20)
+
+    \\text{s.t.}\\; x̄_{i+1} = A x̄_i + B ū_i,\\; u_{min} − u^r_i ≤ ū_i ≤ u_{max} − u^r_i \\text{ (hard)},
+    \\; x_{min} − x^r_i − ε^- ≤ x̄_i ≤ x_{max} − x^r_i + ε^+ \\text{ (soft)},\\; ε ≥ 0 \\quad (18, 19)
+
+with Q_i = C_iᵀ Q C_i (C_i = G(θ_k) C_act held over the horizon, Q = q·S_y² with S_y = diag(1/‖G_i‖) so that
+q weighs radians of coordinated deflection on every axis: ``effectiveness.axis_scale``), Ψ the solution of the discrete algebraic
+Riccati equation for (A, B, Q_i, R), and x̄_0 = x_k − x^r_0 given. The command is u_k = ū_0 + u^r_0, projected
+onto the hard limits so they hold exactly (OSQP meets constraints only to its tolerance).
+
+Readings of the paper:
+- eq. 18 writes the soft constraints with E = [C_k; −C_k], limits on the output y; the allocator's physical
+  limits are the states' (surface position and rate, eq. 7), so those are the soft constraints here.
+- eq. 19 uses one slack vector ε_k for the whole horizon; so do we (ε⁺, ε⁻ per state, shared over i).
+- eq. 20 penalises ε only quadratically, so an active limit is exceeded in proportion to its multiplier
+  (≈ λ/2S). An added linear term would make the penalty exact, but we measured it to cost ADMM hundreds of
+  iterations (an L1 penalty is degenerate for it), so S alone is used, large enough that the excess is small.
+- Q_i is only positive semidefinite (G has a null space); a small ``state_regularisation``·I is added so the
+  surfaces in that null space also settle on the target and the problem stays strictly convex.
+
+Decision vector z = [ū_0..ū_{N−1} (mN) | x̄_1..x̄_N (2mN) | ε⁺ (2m) | ε⁻ (2m)].
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_discrete_are
+
+from .actuator import ActuatorModel
+from .effectiveness import axis_scale
+from .horizon import add_dynamics, shifted
+from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
+from .settings import TrackingSettings
+
+
+def state_weight(g: np.ndarray, model: ActuatorModel, settings: TrackingSettings) -> np.ndarray:
+    """Q_i = C_iᵀ Q C_i + ρI with C_i = G C_act (eq. 17) and Q = q·S_y², S_y = diag(1/‖G_i‖)."""
+    return _state_weight(axis_scale(g)[:, None] * g, model, settings)
+
+
+def _state_weight(scaled_g: np.ndarray, model: ActuatorModel, settings: TrackingSettings) -> np.ndarray:
+    c = scaled_g @ model.c_act
+    return settings.output_weight * c.T @ c + settings.state_regularisation * np.eye(c.shape[1])
+
+
+def terminal_weight(g: np.ndarray, model: ActuatorModel, settings: TrackingSettings) -> np.ndarray:
+    """Ψ from the discrete algebraic Riccati equation Ψ = AᵀΨA − AᵀΨB(R + BᵀΨB)⁻¹BᵀΨA + Q_i."""
+    r = settings.input_weight * np.eye(model.m)
+    psi = solve_discrete_are(model.a, model.b, state_weight(g, model, settings), r)
+    return 0.5 * (psi + psi.T)
+
+
+class TrackingProblem:
+    """Builder of the eq. 17-20 QP; :meth:`update` rewrites only values."""
+
+    def __init__(self, model: ActuatorModel, horizon: int, settings: TrackingSettings):
+        self.model, self.horizon, self.settings = model, horizon, settings
+        m, nx, N = model.m, 2 * model.m, horizon
+        self.u0, self.x0, self.ep0, self.em0 = 0, m * N, m * N + nx * N, m * N + nx * N + nx
+        n = self.em0 + nx
+        self.r_dyn, self.r_u = 0, nx * N
+        self.r_xu = self.r_u + m * N
+        self.r_xl = self.r_xu + nx * N
+        self.r_e = self.r_xl + nx * N
+        rows = self.r_e + 2 * nx
+
+        a = PatternBuilder((rows, n))
+        add_dynamics(a, model, N, self.r_dyn, self.u0, self.x0)
+        a.add_diagonal(self.r_u, self.u0, np.ones(m * N))
+        a.add_diagonal(self.r_xu, self.x0, np.ones(nx * N))
+        a.add_diagonal(self.r_xl, self.x0, np.ones(nx * N))
+        for i in range(N):
+            a.add_diagonal(self.r_xu + i * nx, self.ep0, -np.ones(nx))
+            a.add_diagonal(self.r_xl + i * nx, self.em0, np.ones(nx))
+        a.add_diagonal(self.r_e, self.ep0, np.ones(2 * nx))
+        matrix, _ = a.build()
+
+        s = settings
+        p = PatternBuilder((n, n), upper_triangle=True)
+        p.add_diagonal(self.u0, self.u0, np.full(m * N, 2 * s.input_weight))
+        # Q_i = C_actᵀGᵀQGC_act + ρI: a dense position block and a diagonal, whatever G is
+        q_pattern = np.eye(nx, dtype=bool)
+        q_pattern[:m, :m] = True
+        q_keys = [p.add(self.x0 + i * nx, self.x0 + i * nx, np.ones((nx, nx)), pattern=q_pattern)
+                  for i in range(N - 1)]
+        psi_key = p.add(self.x0 + (N - 1) * nx, self.x0 + (N - 1) * nx, np.ones((nx, nx)))
+        p.add_diagonal(self.ep0, self.ep0, np.full(2 * nx, 2 * s.slack_weight))
+        p_matrix, slots = p.build()
+        self._q_block = RepeatedBlock([slots[k] for k in q_keys])
+        self._psi_block = RepeatedBlock([slots[psi_key]])
+        q = np.zeros(n)
+        lb, ub = np.full(rows, -INFINITY), np.full(rows, INFINITY)
+        lb[self.r_dyn:self.r_u] = ub[self.r_dyn:self.r_u] = 0.0  # model rows; the first block gets A x̄_0
+        lb[self.r_e:] = 0.0
+        self.qp = QuadraticProgram(P=p_matrix, q=q, A=matrix, lb=lb, ub=ub)
+        self._g = None
+        self._g_terminal = None
+        self.z_steps = ((self.u0, m), (self.x0, nx))
+        self.y_steps = ((self.r_dyn, nx), (self.r_u, m), (self.r_xu, nx), (self.r_xl, nx))
+
+    def _needs_new_terminal(self, g: np.ndarray, refresh: bool) -> bool:
+        if refresh or self._g_terminal is None:
+            return True
+        scale = np.linalg.norm(self._g_terminal)
+        return np.linalg.norm(g - self._g_terminal) > self.settings.terminal_refresh_change * max(scale, 1e-12)
+
+    def update(self, g: np.ndarray, scale: np.ndarray, u_lower: np.ndarray, u_upper: np.ndarray,
+               x_error: np.ndarray, x_reference: np.ndarray, u_reference: np.ndarray, x_lower: np.ndarray,
+               x_upper: np.ndarray, refresh_terminal: bool = False) -> bool:
+        """Write step k's data: G with its axis scale S_y, hard input limits, x̄_0, the target x^r_1..x^r_N
+        (N, 2m) and u^r (N, m), the soft state limits. Ψ is recomputed when G moved by more than
+        ``terminal_refresh_change`` since it was last computed, or on ``refresh_terminal`` (a failure).
+        Returns True when matrix values changed."""
+        qp, nx = self.qp, 2 * self.model.m
+        changed = self._g is None or not np.array_equal(g, self._g)
+        if changed:
+            self._q_block.write(qp.P, 2 * _state_weight(scale[:, None] * g, self.model, self.settings))
+            self._g = g.copy()
+        if self._needs_new_terminal(g, refresh_terminal):
+            self._psi_block.write(qp.P, 2 * terminal_weight(g, self.model, self.settings))
+            self._g_terminal = g.copy()
+            changed = True
+        qp.lb[self.r_dyn:self.r_dyn + nx] = qp.ub[self.r_dyn:self.r_dyn + nx] = self.model.a @ x_error
+        qp.lb[self.r_u:self.r_xu] = (u_lower - u_reference).ravel()
+        qp.ub[self.r_u:self.r_xu] = (u_upper - u_reference).ravel()
+        qp.ub[self.r_xu:self.r_xl] = (x_upper - x_reference).ravel()
+        qp.lb[self.r_xl:self.r_e] = (x_lower - x_reference).ravel()
+        return changed
+
+    def first_input(self, z: np.ndarray) -> np.ndarray:
+        """ū_0 of a solution."""
+        return z[self.u0:self.u0 + self.model.m]
+
+    def warm_start(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The previous primal and dual solutions shifted one step."""
+        return shifted(z, self.z_steps, self.horizon), shifted(y, self.y_steps, self.horizon)
