@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -64,29 +65,31 @@ class Vehicle:
         return len(self.surfaces)
 
     def _column(self, field: str) -> np.ndarray:
-        return np.array([getattr(s, field) for s in self.surfaces], dtype=float)
+        column = np.array([getattr(s, field) for s in self.surfaces], dtype=float)
+        column.flags.writeable = False  # cached: shared by every caller
+        return column
 
-    @property
+    @cached_property
     def lower_rad(self) -> np.ndarray:
         return self._column("min_rad")
 
-    @property
+    @cached_property
     def upper_rad(self) -> np.ndarray:
         return self._column("max_rad")
 
-    @property
+    @cached_property
     def rate_max_rad_s(self) -> np.ndarray:
         return self._column("rate_max_rad_s")
 
-    @property
+    @cached_property
     def preferred_rad(self) -> np.ndarray:
         return self._column("preferred_rad")
 
-    @property
+    @cached_property
     def zeta(self) -> np.ndarray:
         return self._column("zeta")
 
-    @property
+    @cached_property
     def omega_n_rad_s(self) -> np.ndarray:
         return self._column("omega_n_rad_s")
 

@@ -47,9 +47,8 @@ class HighsSolver:
         ub = np.where(qp.ub >= INFINITY / 10, highspy.kHighsInf, qp.ub)
         return lb, ub
 
-    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True,
-              warm=None) -> QPSolution:
-        """Solve from HiGHS's previous basis (``warm`` is accepted and ignored: the basis is the warm start)."""
+    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
+        """Solve from HiGHS's previous basis (its warm start)."""
         if qp.P.nnz:
             raise ValueError("HighsSolver solves linear programs only (P must be empty)")
         if self._highs is None:

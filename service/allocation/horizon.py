@@ -1,4 +1,4 @@
-"""Pieces both MPCA stages share: the model as equality rows over the horizon, warm-start shifting, previews.
+"""Pieces the MPCA stages share: the model as equality rows over the horizon, per-step views, previews.
 
 Both QPs keep the inputs u_0..u_{N−1} and the states x_1..x_N as variables (the sparse form of eq. 10), so
 the model enters as equality rows and G only as a few small blocks: updates touch few values.
@@ -24,16 +24,6 @@ def add_dynamics(builder: PatternBuilder, model: ActuatorModel, horizon: int, ro
         builder.add(r, u_col + i * m, -model.b, pattern=model.b != 0)
         if i > 0:
             builder.add(r, x_col + (i - 1) * n, -model.a, pattern=model.a != 0)
-
-
-def shifted(vector: np.ndarray, blocks: tuple[tuple[int, int], ...], horizon: int) -> np.ndarray:
-    """A copy of ``vector`` with each per-step block ``(start, width)`` moved one step earlier, the last step
-    repeated: the warm start for the next sample, whose horizon begins one step later."""
-    out = vector.copy()
-    for start, width in blocks:
-        block = out[start:start + width * horizon].reshape(horizon, width)
-        block[:-1] = block[1:].copy()
-    return out
 
 
 def per_step(vector: np.ndarray, start: int, width: int, horizon: int) -> np.ndarray:

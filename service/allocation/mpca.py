@@ -51,22 +51,42 @@ class MPCA:
         self.model = ActuatorModel.from_vehicle(vehicle, settings.dt_s)
         self.target = TargetProblem(self.model, settings.horizon, settings.target)
         self.tracking = TrackingProblem(self.model, settings.horizon, settings.tracking)
-        make = solver_factory if solver_factory is not None else (lambda: OsqpSolver(settings.osqp))
-        self.target_solver, self.tracking_solver = make(), make()
-        self._terminal_failures = None
+        self._make_solver = solver_factory if solver_factory is not None else (lambda: OsqpSolver(settings.osqp))
+        self._configured = None  # G, limits and what derives from them, as last written into the QPs
         self.reset()
 
     def reset(self, actuator_state: np.ndarray | None = None) -> None:
-        """Start afresh (a new run): surfaces at rest at their preferred deflections unless told otherwise."""
+        """Start afresh (a new run): surfaces at rest at their preferred deflections unless told otherwise.
+        The solvers are made anew too, so a reset allocator computes exactly what a new one would."""
+        self.target_solver, self.tracking_solver = self._make_solver(), self._make_solver()
+        self._configured = None
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
         self.state = MPCAState(reference_state=None, state_estimate=np.array(x, dtype=float),
                                last_command=np.array(x[:m], dtype=float))
-        self.last_target = self.last_tracking = None  # the last usable QPSolutions: warm starts, diagnostics
+        self.last_target = self.last_tracking = None  # the last usable QPSolutions, for diagnostics
 
     def set_failure(self, failure: Failure) -> None:
         validate_failure(failure, self.vehicle.m)
         self.state = replace(self.state, failures=self.state.failures.with_failure(failure))
+
+    def _configure(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+        """Re-derive the matrices and limits when G moved by more than the refresh change, or the limits or
+        failures changed; otherwise keep them (the common case: only vectors change). True on a change."""
+        c = self._configured
+        if c is not None and c["failures"] == self.state.failures and np.array_equal(c["lower"], lower) \
+                and np.array_equal(c["upper"], upper) and np.linalg.norm(g - c["g"]) <= \
+                self.settings.effectiveness_refresh_change * np.linalg.norm(c["g"]):
+            return False
+        rate = self.model.rate_max_rad_s
+        c = {"g": g, "lower": lower, "upper": upper, "failures": self.state.failures, "scale": axis_scale(g),
+             "x_lower": np.concatenate([lower, -rate]), "x_upper": np.concatenate([upper, rate])}
+        c["limits"] = self.target.tightened_limits(lower, upper)
+        self.target.configure(g, c["scale"], c["limits"])
+        refresh = self._configured is None or self._configured["failures"] != c["failures"]
+        self.tracking.configure(g, c["scale"], lower, upper, c["x_lower"], c["x_upper"], refresh)
+        self._configured = c
+        return True
 
     def _reference_start(self, x_k: np.ndarray, x_lower: np.ndarray, x_upper: np.ndarray) -> np.ndarray:
         """x^r_0: carried from the last step (or x_k at the first), projected onto the present limits so that a
@@ -84,50 +104,42 @@ class MPCA:
         v, model, N = self.vehicle, self.model, self.settings.horizon
         x_k = demand.actuator_state if demand.actuator_state is not None else self.state.state_estimate
         failures = self.state.failures
-        g, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, failures, x_k[:v.m])
-        x_lower = np.concatenate([lower, -model.rate_max_rad_s])
-        x_upper = np.concatenate([upper, model.rate_max_rad_s])
-        x_r0 = self._reference_start(x_k, x_lower, x_upper)
+        g_now, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, failures, x_k[:v.m])
+        changed = self._configure(g_now, lower, upper)
+        c = self._configured
+        x_r0 = self._reference_start(x_k, c["x_lower"], c["x_upper"])
         reference = preview_horizon(demand.y_des, demand.preview, N)
-        scale = axis_scale(g)
 
-        preferred = self.target.preferred_input(g, lower, upper, x_r0, reference, v.preferred_rad)
-        changed = self.target.update(g, scale, lower, upper, x_r0, reference, preferred)
-        warm = None if self.last_target is None else self.target.warm_start(self.last_target.z, self.last_target.y)
-        target = self.target_solver.solve(self.target.qp, changed, warm)
+        preferred = self.target.preferred_input(c["g"], c["limits"], x_r0, reference, v.preferred_rad)
+        self.target.update(x_r0, reference, preferred)
+        target = self.target_solver.solve(self.target.qp, changed)
         if target.status == SolveStatus.FAILED:
-            return self._hold(demand, g, lower, upper, target.status, target.iterations)
+            return self._hold(demand, g_now, lower, upper, target.status, target.iterations)
         self.last_target = target
         u_ref, x_ref = self.target.unpack(target.z)
 
-        refresh = failures != self._terminal_failures
-        self._terminal_failures = failures
-        changed = self.tracking.update(g, scale, lower, upper, x_k - x_r0, x_ref, u_ref, x_lower, x_upper,
-                                       refresh)
-        warm = None if self.last_tracking is None else self.tracking.warm_start(self.last_tracking.z,
-                                                                                 self.last_tracking.y)
-        tracking = self.tracking_solver.solve(self.tracking.qp, changed, warm)
+        self.tracking.update(x_k - x_r0, x_ref, u_ref)
+        tracking = self.tracking_solver.solve(self.tracking.qp, changed)
         iterations = target.iterations + tracking.iterations
         status = min(target.status, tracking.status, key=_WORST_FIRST.index)
         if status == SolveStatus.FAILED:
-            return self._hold(demand, g, lower, upper, status, iterations)
+            return self._hold(demand, g_now, lower, upper, status, iterations)
         self.last_tracking = tracking
 
         command = np.clip(self.tracking.first_input(tracking.z) + u_ref[0], lower, upper)
         x_next = model.predict(x_k, command)
         self.state = replace(self.state, reference_state=x_ref[0], state_estimate=x_next, last_command=command)
         return AllocationResult(
-            command_rad=command, unallocated=reference[0] - g @ x_next[:v.m],
+            command_rad=command, unallocated=reference[0] - g_now @ x_next[:v.m],
             saturation=saturation_flags(command, lower, upper, x_next[v.m:], -model.rate_max_rad_s,
                                         model.rate_max_rad_s),
             status=status, iterations=iterations, method=self.method)
 
     def _hold(self, demand: Demand, g, lower, upper, status: SolveStatus, iterations: int) -> AllocationResult:
-        """No usable solution: hold the last command (within the present limits); warm starts are dropped."""
+        """No usable solution: hold the last command (within the present limits)."""
         command = np.clip(self.state.last_command, lower, upper)
         x_k = demand.actuator_state if demand.actuator_state is not None else self.state.state_estimate
         self.state = replace(self.state, state_estimate=self.model.predict(x_k, command), last_command=command)
-        self.last_target = self.last_tracking = None
         return AllocationResult(command_rad=command, unallocated=demand.y_des - g @ command,
                                 saturation=saturation_flags(command, lower, upper), status=SolveStatus.FAILED,
                                 iterations=iterations, method=self.method)

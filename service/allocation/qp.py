@@ -148,7 +148,7 @@ class OsqpSettings:
     max_iter: int = 4000
     time_limit: float = 1e10        # s, OSQP's "no limit"; the deadline monitor sets it inside the step budget
     polishing: bool = False         # measured: exact when it works, but +40 % time per step
-    check_termination: int = 10     # each check costs about an iteration; warm starts converge in tens
+    check_termination: int = 5      # each check costs about an iteration; warm starts converge in 5-30
     adaptive_rho: bool = True
     adaptive_rho_interval: int = 25  # iterations, not OSQP's default (a fraction of setup time): deterministic
     scaling: int = 1                # one Ruiz pass: matrix updates rescale, 10 passes cost 2× the update
@@ -167,15 +167,18 @@ _OSQP_STATUS = {
 
 
 class OsqpSolver:
-    """OSQP back end: set up on the first solve, then only updated (vectors always, matrix values on request)."""
+    """OSQP back end: set up on the first solve, then only updated (vectors always, matrix values on request),
+    warm-started from its own last solution."""
 
     def __init__(self, settings: OsqpSettings = OsqpSettings()):
         self.settings = settings
         self._osqp: osqp.OSQP | None = None
 
-    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True,
-              warm: tuple[np.ndarray, np.ndarray] | None = None) -> QPSolution:
-        """Solve, after pushing the new vectors (and matrix values if ``matrices_changed``); ``warm`` = (z, y)."""
+    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
+        """Solve, after pushing the new vectors (and matrix values if ``matrices_changed``).
+
+        OSQP starts from its previous primal and dual solution. We measured that better than the previous
+        solution shifted one step along the horizon (target QP: 10 iterations against 25, closed loop T2-6)."""
         if self._osqp is None:
             self._osqp = osqp.OSQP()
             self._osqp.setup(qp.P, qp.q, qp.A, qp.lb, qp.ub,
@@ -187,8 +190,6 @@ class OsqpSolver:
             self._solver.update_data_vec(q=qp.q, l=qp.lb, u=qp.ub)
             if matrices_changed:
                 self._solver.update_data_mat(P_x=qp.P.data, P_i=None, A_x=qp.A.data, A_i=None)
-        if warm is not None:
-            self._solver.warm_start(warm[0], warm[1])
         self._solver.solve()
         info = self._solver.info
         status = _OSQP_STATUS.get(info.status_val, SolveStatus.FAILED)

@@ -19,9 +19,8 @@ _FINITE = INFINITY / 10
 class ReferenceSolver:
     """Solve a QuadraticProgram with an accurate interior-point method (Clarabel through cvxpy)."""
 
-    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True,
-              warm=None) -> QPSolution:
-        """Solve from scratch to 1e-10 (``matrices_changed`` and ``warm`` are accepted and ignored)."""
+    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
+        """Solve from scratch to 1e-10 (``matrices_changed`` is accepted and ignored)."""
         z = cp.Variable(qp.n)
         p_full = (qp.P + sparse.triu(qp.P, k=1).T).tocsc()
         objective = qp.q @ z

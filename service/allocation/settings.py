@@ -54,6 +54,9 @@ class MPCASettings:
 
     horizon: int = 10                      # N (paper §IV)
     dt_s: float = 0.02                     # T_s (paper §IV)
+    effectiveness_refresh_change: float = 1e-3  # refresh the QP matrices when ‖G − G_used‖/‖G_used‖ exceeds this
+    # (G moves ~1e-5 per step in the closed loop, measured: the matrices refresh every ~100 steps, and a
+    # refactorisation is the largest single cost of a step. The unallocated acceleration uses the current G.)
     target: TargetSettings = field(default_factory=TargetSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     osqp: OsqpSettings = field(default_factory=OsqpSettings)

@@ -34,7 +34,7 @@ from scipy.linalg import solve_discrete_are
 
 from .actuator import ActuatorModel
 from .effectiveness import axis_scale
-from .horizon import add_dynamics, shifted
+from .horizon import add_dynamics, per_step
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import TrackingSettings
 
@@ -57,7 +57,8 @@ def terminal_weight(g: np.ndarray, model: ActuatorModel, settings: TrackingSetti
 
 
 class TrackingProblem:
-    """Builder of the eq. 17-20 QP; :meth:`update` rewrites only values."""
+    """Builder of the eq. 17-20 QP: :meth:`configure` when G or the limits change, then :meth:`update` each
+    step; both rewrite values only."""
 
     def __init__(self, model: ActuatorModel, horizon: int, settings: TrackingSettings):
         self.model, self.horizon, self.settings = model, horizon, settings
@@ -99,44 +100,36 @@ class TrackingProblem:
         lb[self.r_dyn:self.r_u] = ub[self.r_dyn:self.r_u] = 0.0  # model rows; the first block gets A x̄_0
         lb[self.r_e:] = 0.0
         self.qp = QuadraticProgram(P=p_matrix, q=q, A=matrix, lb=lb, ub=ub)
-        self._g = None
         self._g_terminal = None
-        self.z_steps = ((self.u0, m), (self.x0, nx))
-        self.y_steps = ((self.r_dyn, nx), (self.r_u, m), (self.r_xu, nx), (self.r_xl, nx))
 
-    def _needs_new_terminal(self, g: np.ndarray, refresh: bool) -> bool:
-        if refresh or self._g_terminal is None:
+    def _needs_new_terminal(self, g: np.ndarray) -> bool:
+        if self._g_terminal is None:
             return True
         scale = np.linalg.norm(self._g_terminal)
         return np.linalg.norm(g - self._g_terminal) > self.settings.terminal_refresh_change * max(scale, 1e-12)
 
-    def update(self, g: np.ndarray, scale: np.ndarray, u_lower: np.ndarray, u_upper: np.ndarray,
-               x_error: np.ndarray, x_reference: np.ndarray, u_reference: np.ndarray, x_lower: np.ndarray,
-               x_upper: np.ndarray, refresh_terminal: bool = False) -> bool:
-        """Write step k's data: G with its axis scale S_y, hard input limits, x̄_0, the target x^r_1..x^r_N
-        (N, 2m) and u^r (N, m), the soft state limits. Ψ is recomputed when G moved by more than
-        ``terminal_refresh_change`` since it was last computed, or on ``refresh_terminal`` (a failure).
-        Returns True when matrix values changed."""
-        qp, nx = self.qp, 2 * self.model.m
-        changed = self._g is None or not np.array_equal(g, self._g)
-        if changed:
-            self._q_block.write(qp.P, 2 * _state_weight(scale[:, None] * g, self.model, self.settings))
-            self._g = g.copy()
-        if self._needs_new_terminal(g, refresh_terminal):
+    def configure(self, g: np.ndarray, scale: np.ndarray, u_lower: np.ndarray, u_upper: np.ndarray,
+                  x_lower: np.ndarray, x_upper: np.ndarray, refresh_terminal: bool = False) -> None:
+        """Write what changes only with G (refreshed) or the limits: Q_i, the hard input and soft state limits,
+        and Ψ when G moved by more than ``terminal_refresh_change`` since it was last computed or on
+        ``refresh_terminal`` (a failure)."""
+        qp, N = self.qp, self.horizon
+        self._q_block.write(qp.P, 2 * _state_weight(scale[:, None] * g, self.model, self.settings))
+        if refresh_terminal or self._needs_new_terminal(g):
             self._psi_block.write(qp.P, 2 * terminal_weight(g, self.model, self.settings))
             self._g_terminal = g.copy()
-            changed = True
+        self._limits = (u_lower, u_upper, x_lower, x_upper)
+
+    def update(self, x_error: np.ndarray, x_reference: np.ndarray, u_reference: np.ndarray) -> None:
+        """Write step k's vectors: x̄_0 = x_k − x^r_0, the target x^r_1..x^r_N (N, 2m) and u^r (N, m)."""
+        qp, nx, N, m = self.qp, 2 * self.model.m, self.horizon, self.model.m
+        u_lower, u_upper, x_lower, x_upper = self._limits
         qp.lb[self.r_dyn:self.r_dyn + nx] = qp.ub[self.r_dyn:self.r_dyn + nx] = self.model.a @ x_error
-        qp.lb[self.r_u:self.r_xu] = (u_lower - u_reference).ravel()
-        qp.ub[self.r_u:self.r_xu] = (u_upper - u_reference).ravel()
-        qp.ub[self.r_xu:self.r_xl] = (x_upper - x_reference).ravel()
-        qp.lb[self.r_xl:self.r_e] = (x_lower - x_reference).ravel()
-        return changed
+        np.subtract(u_lower, u_reference, out=per_step(qp.lb, self.r_u, m, N))
+        np.subtract(u_upper, u_reference, out=per_step(qp.ub, self.r_u, m, N))
+        np.subtract(x_upper, x_reference, out=per_step(qp.ub, self.r_xu, nx, N))
+        np.subtract(x_lower, x_reference, out=per_step(qp.lb, self.r_xl, nx, N))
 
     def first_input(self, z: np.ndarray) -> np.ndarray:
         """ū_0 of a solution."""
         return z[self.u0:self.u0 + self.model.m]
-
-    def warm_start(self, z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The previous primal and dual solutions shifted one step."""
-        return shifted(z, self.z_steps, self.horizon), shifted(y, self.y_steps, self.horizon)
