@@ -24,5 +24,8 @@ bench: $(STAMP)
 verify: $(STAMP)
 	$(PY) tools/verify_offline.py
 
+tables: $(STAMP)
+	$(PY) tools/reproduce_tables.py --json out/tables.json --md out/tables.md --plots out/plots
+
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -140,10 +140,10 @@ class OsqpSettings:
 
     Termination is absolute only (eps_rel = 0): a relative test scales with the largest gradient term, which
     in an infeasible target is the slack penalty, and then lets the commands drift by tenths of a degree.
-    3e-5 keeps the first command within 0.05 deg of the 1e-10 reference (tools/verify_offline.py).
+    1e-5 keeps the first command within 0.05 deg of the 1e-10 reference (tools/verify_offline.py).
     """
 
-    eps_abs: float = 3e-5
+    eps_abs: float = 1e-5
     eps_rel: float = 0.0
     max_iter: int = 4000
     time_limit: float = 1e10        # s, OSQP's "no limit"; the deadline monitor sets it inside the step budget
