@@ -262,8 +262,9 @@ def markdown(rows: list[dict], config: dict, verdict: dict, vehicle) -> str:
          f"Vehicle `{config['vehicle']}`; {config['duration']}; predictor flow angles "
          f"{'propagated' if config['predict_flow_angles'] else 'held (paper)'}; {config['jobs']} parallel jobs; "
          f"whole run {config['wall_s']:.1f} s wall. Code: {_source_text(config.get('source'))}.", "",
-         "Ours: pitch-rate error ω_m − ω, MSE in (rad/s)², max error in rad/s. Paper: as printed (another vehicle, "
-         "units not stated; its √MSE exceeds its max error), so compare the **MOIC/MPCA ratios**, not the values. "
+         "Ours: pitch-rate error ω_m − ω, MSE in (rad/s)², max error in rad/s. "
+         "Paper: as printed (another vehicle, units not stated; its √MSE exceeds its max error), "
+         "so compare the **MOIC/MPCA ratios**, not the values. "
          "`unstable@t` = a body rate left ±3 rad/s at t (the value in brackets covers the steps before).", ""]
     tables = (("Table 1 (nominal)", [r for r in rows if r["id"].startswith("T1")]),
               ("Table 2 (failures)", [r for r in rows if r["id"].startswith("T2")]))

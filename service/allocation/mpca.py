@@ -110,7 +110,7 @@ class MPCA:
         x_r0 = self._reference_start(x_k, c["x_lower"], c["x_upper"])
         reference = preview_horizon(demand.y_des, demand.preview, N)
 
-        preferred = self.target.preferred_input(c["g"], c["limits"], x_r0, reference, v.preferred_rad)
+        preferred = self.target.preferred_input(c["limits"], x_r0, reference, v.preferred_rad)
         self.target.update(x_r0, reference, preferred)
         target = self.target_solver.solve(self.target.qp, changed)
         if target.status == SolveStatus.FAILED:

@@ -15,7 +15,7 @@ class PreferredInput(str, Enum):
     """u^p of eq. 12."""
 
     PREFERRED = "preferred"    # the vehicle's preferred deflections δ_p (zero for flaps and tails): the paper's "0"
-    MIN_ENERGY = "min_energy"  # u^p = u_0 + W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹(r − K u_0), the paper's weighted minimum-energy choice
+    MIN_ENERGY = "min_energy"  # u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r − K u_0) about u_0 = δ_p: the paper's minimum-energy choice
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class TargetSettings:
     state_slack_weight: float = 10.0       # Q_r = q·I on x^s, rad⁻² and (rad/s)⁻² (w_2 = 0)
     input_weight: float = 1.0              # R_r = r·I on (u^r − u^p), rad⁻²
     tightening_fraction: float = 0.02      # Δ of eq. 13 as a fraction of each limit's range: strictly positive
-    preferred_input: PreferredInput = PreferredInput.PREFERRED
+    preferred_input: PreferredInput = PreferredInput.MIN_ENERGY
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,6 @@ from __future__ import annotations
 import numpy as np
 
 from .actuator import ActuatorModel, prediction_matrices
-from .effectiveness import axis_scale
 from .horizon import per_step
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import PreferredInput, TargetSettings
@@ -93,6 +92,7 @@ class TargetProblem:
         qp, N, m, s = self.qp, self.horizon, self.model.m, self.settings
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
+        self._k_pinv = np.linalg.pinv(self._k)   # Kᵀ(KKᵀ)⁻¹ for the minimum-energy u^p
         self._hessian.write(qp.P, 2 * (s.output_slack_weight * self._k.T @ self._k + s.input_weight * np.eye(m * N)))
         self._scale = scale
         u_lo, u_hi, x_lo, x_hi = limits
@@ -111,17 +111,20 @@ class TargetProblem:
         np.subtract(self._x_lo, free, out=qp.lb[self.r_x:])
         np.subtract(self._x_hi, free, out=qp.ub[self.r_x:])
 
-    def preferred_input(self, g: np.ndarray, limits: tuple, x_start, reference, preferred_rad) -> np.ndarray:
-        """u^p (N, m): the preferred deflections, or the paper's weighted minimum-energy input (W = I) about them:
-        u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r − H x^r_0 − K u_0), K the condensed input-to-output map of eq. 10."""
+    def preferred_input(self, limits: tuple, x_start: np.ndarray, reference: np.ndarray,
+                        preferred_rad: np.ndarray) -> np.ndarray:
+        """u^p (N, m) of eq. 12, after :meth:`configure`.
+
+        ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input (W = I) taken about the preferred
+        deflections u_0 = δ_p, u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r_k − K u_0): it meets the preview exactly, so R_r only
+        resolves the redundancy and a reachable demand is met with no output error (with u^p = δ_p the
+        quadratic output penalty is a ridge regression against R_r and leaves a steady error). K⁺ is cached
+        with K. ``PREFERRED``: u^p = δ_p (the paper's "u^p = 0")."""
         base = np.broadcast_to(np.clip(preferred_rad, limits[0], limits[1]), (self.horizon, preferred_rad.size))
         if self.settings.preferred_input == PreferredInput.PREFERRED:
             return base
-        scale = axis_scale(g)
-        c_bar = np.kron(np.eye(self.horizon), (scale[:, None] * g) @ self.model.c_act)
-        k = c_bar @ self._gamma
-        residual = (reference * scale).ravel() - c_bar @ self._phi @ x_start - k @ base.ravel()
-        return base + np.linalg.lstsq(k, residual, rcond=None)[0].reshape(self.horizon, -1)
+        residual = (reference * self._scale).ravel() - self._h @ x_start - self._k @ base.ravel()
+        return base + (self._k_pinv @ residual).reshape(self.horizon, -1)
 
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u^r (N, m), x^r_1..x^r_N (N, 2m)) from a solution, the states by eq. 10 from the last x^r_0."""

@@ -1,0 +1,222 @@
+"""``mpca-sim``: run one closed-loop case (a paper table case or a scenario file) and print its summary.
+
+::
+
+    mpca-sim --scenario T1-3 --allocator mpca
+    mpca-sim --scenario T2-6 --allocator moic --duration 20 --json out.json
+    mpca-sim --scenario-file my_case.toml --vehicle my_vehicle.toml --allocator mpca
+
+The run is in-process: the allocator is ``Allocator(scenario_vehicle(scenario, base_vehicle), method)``, driven by
+``sim_client.loop.run``. The summary gives the pitch-rate MSE and max error, the roll and yaw max errors (rad/s,
+deg/s in brackets), whether the run went unstable (a body rate beyond ±3 rad/s), the allocator's compute time per
+step (p50/p99, ms), the solver statuses, surface saturation, the wall time and the number of steps. ``--json``
+writes the metrics object described in ``sim_client.report``.
+
+Exit codes: 0 done (also for an unstable run: that is a result, not an error); 2 bad usage, an unknown scenario id,
+or a scenario or vehicle file that cannot be used (one line on stderr, no traceback); 130 interrupted.
+
+Only the in-process allocators exist for now; ``--allocator`` takes its choices from :data:`ALLOCATORS`, where the
+transport clients (zenoh, mavlink) will be added.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+from service.vehicle import DEFAULT_VEHICLE, VehicleFileError
+from sim_client.report import IN_PROCESS_ALLOCATORS, CaseReport, deg, load_base_vehicle, run_case
+from sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
+
+PROG = "mpca-sim"
+
+# name -> one-line help. Each is run by ``_run``; add the transport clients here when they exist.
+ALLOCATORS: dict[str, str] = {
+    "mpca": "model-predictive dynamic allocation (paper §III), in-process",
+    "moic": "static mixed-optimisation allocation (paper §II, eq. 5), in-process: the baseline",
+}
+assert set(ALLOCATORS) <= set(IN_PROCESS_ALLOCATORS)
+
+
+class UsageError(Exception):
+    """An error the user can fix: printed as one line, exit code 2."""
+
+
+def _scenario_list() -> str:
+    return "\n".join(f"  {sid:5s} {SCENARIOS[sid].description}" for sid in SCENARIO_IDS)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run one closed-loop case of the reentry vehicle with a control allocator, in-process, and "
+                    "print the tracking metrics (the paper's Tables 1 and 2: Luo et al., AIAA JGCD 2007).",
+        epilog="scenario ids (--scenario):\n" + _scenario_list() + "\n\n"
+               "Metrics: error = reference-model rate minus body rate; MSE in (rad/s)^2, max errors in rad/s "
+               "(deg/s in brackets); 'unstable' = a body rate left +-3 rad/s (the run stops there).\n"
+               "Exit codes: 0 done (also when unstable), 2 bad usage / unknown scenario / bad file, 130 interrupted.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--scenario", metavar="ID",
+                     help="built-in case: T1-1..T1-6 (Table 1, nominal) or T2-1..T2-8 (Table 2, failures); "
+                          "list below")
+    src.add_argument("--scenario-file", metavar="FILE.toml", type=Path,
+                     help="custom scenario file (TOML, layout in sim_client/scenarios.py); surfaces and lock "
+                          "positions are checked against the vehicle")
+    p.add_argument("--allocator", choices=tuple(ALLOCATORS), default="mpca",
+                   help="allocator: " + "; ".join(f"{k} = {v}" for k, v in ALLOCATORS.items())
+                        + " (default: %(default)s)")
+    p.add_argument("--duration", type=float, metavar="SECONDS",
+                   help="simulated time in s (default: the scenario's duration_s, 50 s for the built-in cases)")
+    p.add_argument("--vehicle", type=Path, metavar="FILE.toml",
+                   help=f"base vehicle file (default: {DEFAULT_VEHICLE.relative_to(DEFAULT_VEHICLE.parents[2])}); "
+                        "the scenario sets its actuators' zeta and omega_n")
+    p.add_argument("--json", type=Path, metavar="OUT.json",
+                   help="also write the metrics as JSON (rates rad/s, MSE (rad/s)^2, times ms, wall_s in s, steps)")
+    p.add_argument("--predict-flow-angles", action="store_true",
+                   help="the demand predictor also propagates alpha and beta over the horizon (default: off, the "
+                        "paper's theta held; see sim_client/controller.py)")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (it is shown on stderr only when stderr is a terminal)")
+    return p
+
+
+class ProgressBar:
+    """A one-line text bar on ``stream``, redrawn in place; ``close`` erases it."""
+
+    def __init__(self, stream, width: int = 30):
+        self.stream, self.width, self.t0, self.drawn = stream, width, time.perf_counter(), False
+
+    def __call__(self, t_s: float, duration_s: float) -> None:
+        frac = 0.0 if duration_s <= 0 else min(1.0, t_s / duration_s)
+        filled = int(round(frac * self.width))
+        bar = "#" * filled + "." * (self.width - filled)
+        self.stream.write(f"\r[{bar}] {t_s:5.1f}/{duration_s:.1f} s simulated, "
+                          f"{time.perf_counter() - self.t0:5.1f} s wall")
+        self.stream.flush()
+        self.drawn = True
+
+    def close(self) -> None:
+        if self.drawn:
+            self.stream.write("\r\033[K")
+            self.stream.flush()
+
+
+def _rate(x: float) -> str:
+    return f"{x:.3e} rad/s [{deg(x):.4g} deg/s]"
+
+
+def _mse(x: float) -> str:
+    return f"{x:.3e} (rad/s)^2 [{deg(1.0) ** 2 * x:.4g} (deg/s)^2]"
+
+
+def format_summary(rep: CaseReport) -> str:
+    """The human summary of one run (several lines, no trailing newline)."""
+    m = rep.result.metrics
+    sc = rep.scenario
+    lines = [f"scenario    {sc.id}" + (f"  ({sc.description})" if sc.description else ""),
+             f"allocator   {rep.allocator}   duration {rep.duration_s:g} s   predict flow angles "
+             f"{'on' if rep.predict_flow_angles else 'off'}"]
+    for t_f, f in rep.result.failures:
+        lines.append(f"failure     t = {t_f:g} s: {rep.surface_names[f.surface]} {f.kind.name.lower()}"
+                     + (f" at {deg(f.position_rad):.3g} deg" if f.kind.name == "LOCKED" else "")
+                     + (f" by {f.loss_fraction:g}" if f.kind.name == "LOSS" else ""))
+    lines += [f"pitch rate  MSE {_mse(m.pitch_mse)}   max error {_rate(m.pitch_max_error)}",
+              f"roll rate   max error {_rate(m.roll_max_error)}",
+              f"yaw rate    max error {_rate(m.yaw_max_error)}"]
+    if m.unstable:
+        lines.append(f"stability   UNSTABLE: a body rate left +-3 rad/s at t = {m.unstable_time_s:.2f} s "
+                     f"(metrics cover the {m.steps} steps before)")
+    else:
+        lines.append("stability   bounded (all body rates within +-3 rad/s)")
+    lines.append(f"compute     p50 {m.compute_p50_ms:.3f} ms   p99 {m.compute_p99_ms:.3f} ms per step "
+                 f"(allocator call incl. checks: p50 {m.call_p50_ms:.3f} ms, p99 {m.call_p99_ms:.3f} ms)")
+    counts = rep.solver.get("status_counts", {})
+    held = rep.solver.get("held_steps", 0)
+    lines.append("solver      " + ", ".join(f"{v} {k.lower()}" for k, v in counts.items())
+                 + f"; {held} held (no usable solution)"
+                 + (f"; iterations p50 {rep.solver['iterations_p50']:g}, max {rep.solver['iterations_max']}"
+                    if rep.solver.get("iterations_max") is not None else ""))
+    sat = []
+    for name in rep.surface_names:
+        p_, r_ = rep.saturation["position_steps"][name], rep.saturation["rate_steps"][name]
+        if p_ or r_:
+            sat.append(f"{name} {100 * p_ / max(1, m.steps):.0f}% pos/{100 * r_ / max(1, m.steps):.0f}% rate")
+    lines.append("saturation  " + ("; ".join(sat) + " of steps" if sat else "none"))
+    speed = (m.steps * 0.02) / rep.wall_s if rep.wall_s > 0 else math.inf
+    lines.append(f"wall        {rep.wall_s:.2f} s for {m.steps} steps ({speed:.1f}x real time)")
+    return "\n".join(lines)
+
+
+def _load(args) -> tuple:
+    try:
+        base = load_base_vehicle(args.vehicle)
+    except VehicleFileError as err:
+        raise UsageError(f"bad vehicle file: {err}") from None
+    except OSError as err:
+        raise UsageError(f"cannot read vehicle file {args.vehicle}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"bad vehicle file: {args.vehicle}: not UTF-8 text") from None
+    if args.scenario_file is not None:
+        try:
+            scenario = load_scenario_file(args.scenario_file, base)
+        except ScenarioFileError as err:
+            raise UsageError(f"bad scenario file: {err}") from None
+        except OSError as err:
+            raise UsageError(f"cannot read scenario file {args.scenario_file}: {err.strerror or err}") from None
+        except UnicodeDecodeError:
+            raise UsageError(f"bad scenario file: {args.scenario_file}: not UTF-8 text") from None
+    else:
+        try:
+            scenario = get_scenario(args.scenario)
+        except KeyError as err:
+            raise UsageError(err.args[0]) from None
+    for _, failure in scenario.failures:
+        if not 0 <= failure.surface < base.m:
+            raise UsageError(f"scenario {scenario.id} fails surface {failure.surface}, but vehicle {base.name} has "
+                             f"only {base.m} surfaces")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise UsageError(f"--duration {args.duration:g}: must be a positive number of seconds")
+    if args.duration is not None and args.duration < 0.02:
+        raise UsageError(f"--duration {args.duration:g}: shorter than one 0.02 s step")
+    return base, scenario
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exit_:  # --help (0) or an argparse usage error (2, already printed): return, not raise
+        return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+    try:
+        base, scenario = _load(args)
+        if args.json is not None and args.json.parent and not args.json.parent.exists():
+            raise UsageError(f"--json {args.json}: directory {args.json.parent} does not exist")
+    except UsageError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    bar = ProgressBar(sys.stderr) if (not args.no_progress and sys.stderr.isatty()) else None
+    try:
+        rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if bar is not None:
+            bar.close()
+    print(format_summary(rep))
+    if args.json is not None:
+        try:
+            args.json.write_text(json.dumps(rep.to_json(), indent=2, allow_nan=False) + "\n")
+        except OSError as err:
+            print(f"{PROG}: error: cannot write {args.json}: {err.strerror or err}", file=sys.stderr)
+            return 2
+        print(f"metrics     written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,209 @@
+"""Running one closed-loop case in-process and reporting it: shared by ``mpca-sim`` and ``tools/reproduce_tables.py``.
+
+:func:`run_case` builds the allocator the way the loop requires (``Allocator(scenario_vehicle(scenario, base),
+method)``), wraps it in a :class:`RecordingLink` that keeps the per-step solver status, iteration count and
+saturation flags (the loop's :class:`~sim_client.loop.RunResult` keeps the command and the method, not those), runs
+:func:`sim_client.loop.run` and returns a :class:`CaseReport`.
+
+JSON layout of a run (:meth:`CaseReport.to_json`), rates in rad/s, MSE in (rad/s)², times in ms unless named
+``_s``::
+
+    {"scenario": "T1-3", "allocator": "mpca", "duration_s": 50.0, "predict_flow_angles": false,
+     "mse": ..., "max_err": ..., "roll_max": ..., "yaw_max": ..., "roll_mse": ..., "yaw_mse": ...,
+     "unstable": false, "unstable_time_s": null,
+     "compute_p50_ms": ..., "compute_p99_ms": ..., "call_p50_ms": ..., "call_p99_ms": ...,
+     "wall_s": ..., "steps": 2500,
+     "solver": {"status_counts": {"SOLVED": 2500}, "held_steps": 0, "iterations_p50": ..., "iterations_max": ...},
+     "saturation": {"position_steps": {"right_flap": 0, ...}, "rate_steps": {...}}}
+
+``mse``/``max_err`` are the pitch-rate MSE and max error of ω_m − ω; ``roll_max``/``yaw_max`` the roll and yaw
+rate max errors; "unstable" means a body rate left ±3 rad/s (the run stops there and the metrics cover the steps
+before). ``held_steps`` counts steps where the solver gave no usable answer and the allocator held its last
+command (status FAILED). Non-finite numbers are written as null, so the file is strict JSON.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+import os
+import sys
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from service.allocation.types import AllocationResult, Demand, Failure, Saturation, SolveStatus
+from service.allocator import Allocator
+from service.vehicle import Vehicle, load_vehicle
+from sim_client.loop import RunResult, run
+from sim_client.scenarios import Scenario, scenario_vehicle
+
+__all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
+           "native_stdout_to_stderr", "deg", "finite_or_none"]
+
+IN_PROCESS_ALLOCATORS = ("mpca", "moic")  # Allocator methods run in-process; transports (zenoh, mavlink) come later
+
+
+def deg(x: float) -> float:
+    """rad → deg (also rad/s → deg/s)."""
+    return math.degrees(x)
+
+
+def finite_or_none(x):
+    """A float for JSON: None for NaN/inf (strict JSON has neither)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@contextlib.contextmanager
+def native_stdout_to_stderr():
+    """Send what native code prints on file descriptor 1 to stderr while inside.
+
+    highspy prints its banner ("Running HiGHS …") from C++ on the first ``Highs()`` of a process, before any
+    option can silence it; that would mix into a summary or a Markdown table on stdout. Nothing is discarded.
+    C stdio buffers fd 1 when it is not a terminal, so the C buffer is flushed before fd 1 is restored.
+    """
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no real fd 1 (e.g. captured stdout): nothing to redirect
+        yield
+        return
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        try:
+            sys.stdout.flush()
+        except ValueError:
+            pass
+        _flush_c_stdio()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _flush_c_stdio() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library symbols to reach (not POSIX): nothing buffered we can flush
+        pass
+
+
+class RecordingLink:
+    """An :class:`~sim_client.loop.AllocatorLink` that forwards to ``inner`` and records each step's diagnostics.
+
+    The first step runs inside :func:`native_stdout_to_stderr`, since the solvers are set up lazily on it.
+    """
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.status: list[int] = []
+        self.iterations: list[int] = []
+        self.saturation: list[np.ndarray] = []
+
+    def step(self, demand: Demand) -> AllocationResult:
+        if self.status:
+            result = self.inner.step(demand)
+        else:  # solvers set up lazily on the first step (HiGHS prints its banner then)
+            with native_stdout_to_stderr():
+                result = self.inner.step(demand)
+        self.status.append(int(result.status))
+        self.iterations.append(int(result.iterations))
+        self.saturation.append(np.asarray(result.saturation, dtype=np.uint8))
+        return result
+
+    def set_failure(self, failure: Failure) -> None:
+        self.inner.set_failure(failure)
+
+    def summary(self, surface_names: list[str]) -> tuple[dict, dict]:
+        """(solver, saturation) summaries for the JSON report."""
+        counts = Counter(SolveStatus(s).name for s in self.status)
+        its = np.asarray(self.iterations, dtype=float)
+        solver = {"status_counts": dict(sorted(counts.items())),
+                  "held_steps": counts.get(SolveStatus.FAILED.name, 0),
+                  "iterations_p50": finite_or_none(np.percentile(its, 50)) if its.size else None,
+                  "iterations_max": int(its.max()) if its.size else None}
+        m = len(surface_names)
+        sat = np.array([s if s.shape == (m,) else np.zeros(m, np.uint8) for s in self.saturation],
+                       dtype=np.uint8).reshape(-1, m)
+        pos = (sat & (Saturation.POSITION_UPPER | Saturation.POSITION_LOWER)) != 0
+        rate = (sat & (Saturation.RATE_UPPER | Saturation.RATE_LOWER)) != 0
+        saturation = {"position_steps": dict(zip(surface_names, map(int, pos.sum(axis=0)))),
+                      "rate_steps": dict(zip(surface_names, map(int, rate.sum(axis=0))))}
+        return solver, saturation
+
+
+@dataclass
+class CaseReport:
+    """One run: the loop's result, the allocator's diagnostics, and how it was run."""
+
+    scenario: Scenario
+    allocator: str
+    duration_s: float
+    predict_flow_angles: bool
+    result: RunResult
+    surface_names: list[str]
+    surface_limits_rad: list[tuple[float, float]]
+    solver: dict = field(default_factory=dict)
+    saturation: dict = field(default_factory=dict)
+
+    @property
+    def wall_s(self) -> float:
+        return self.result.wall_time_s
+
+    @property
+    def steps(self) -> int:
+        return self.result.metrics.steps
+
+    def to_json(self) -> dict:
+        """The run's metrics object (layout in the module docstring)."""
+        m = self.result.metrics
+        out = {"scenario": self.scenario.id, "allocator": self.allocator, "duration_s": self.duration_s,
+               "predict_flow_angles": self.predict_flow_angles,
+               "mse": m.pitch_mse, "max_err": m.pitch_max_error, "roll_max": m.roll_max_error,
+               "yaw_max": m.yaw_max_error, "roll_mse": m.roll_mse, "yaw_mse": m.yaw_mse,
+               "unstable": m.unstable, "unstable_time_s": m.unstable_time_s,
+               "compute_p50_ms": m.compute_p50_ms, "compute_p99_ms": m.compute_p99_ms,
+               "call_p50_ms": m.call_p50_ms, "call_p99_ms": m.call_p99_ms,
+               "wall_s": self.wall_s, "steps": self.steps,
+               "solver": self.solver, "saturation": self.saturation}
+        return {k: (finite_or_none(v) if isinstance(v, float) else v) for k, v in out.items()}
+
+    def series(self) -> dict:
+        """The arrays the plots need (picklable): t, rate error ω_m − ω, deflection, command (rad, rad/s)."""
+        r = self.result
+        return {"t": r.t, "error": r.omega_m - r.omega, "deflection": r.deflection, "command": r.command,
+                "surface_names": self.surface_names, "limits_rad": self.surface_limits_rad}
+
+
+def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
+             predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None) -> CaseReport:
+    """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS).
+
+    ``duration_s`` None: the scenario's own duration. ``base_vehicle`` None: the default vehicle file.
+    """
+    if method not in IN_PROCESS_ALLOCATORS:
+        raise ValueError(f"unknown allocator {method!r}; expected one of {IN_PROCESS_ALLOCATORS}")
+    base = load_vehicle() if base_vehicle is None else base_vehicle
+    vehicle = scenario_vehicle(scenario, base)
+    with native_stdout_to_stderr():
+        link = RecordingLink(Allocator(vehicle, method))  # (and its first step: see RecordingLink.step)
+    duration = scenario.duration_s if duration_s is None else float(duration_s)
+    result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
+                 predict_flow_angles=predict_flow_angles)
+    names = [s.name for s in vehicle.surfaces]
+    solver, saturation = link.summary(names)
+    return CaseReport(scenario=scenario, allocator=method, duration_s=duration,
+                      predict_flow_angles=predict_flow_angles, result=result, surface_names=names,
+                      surface_limits_rad=[(s.min_rad, s.max_rad) for s in vehicle.surfaces],
+                      solver=solver, saturation=saturation)
+
+
+def load_base_vehicle(path: str | Path | None) -> Vehicle:
+    """The base vehicle: the file at ``path``, or the default one (raises VehicleFileError)."""
+    return load_vehicle() if path is None else load_vehicle(path)
