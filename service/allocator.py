@@ -7,8 +7,8 @@
     result.command_rad, result.unallocated, result.saturation, result.status, result.compute_time_s
 
 This is the thin shell around the pure algorithms of ``service.allocation``: it checks every demand at the
-boundary (:class:`DemandError` names what is wrong), times the step with a monotonic clock, and checks the
-command it returns (finite, within the limits in force).
+boundary (:class:`DemandError` names what is wrong), times the step with a monotonic clock, and checks that
+the command it returns is finite (the allocators themselves project it onto the limits in force).
 """
 from __future__ import annotations
 
@@ -33,7 +33,15 @@ class DemandError(ValueError):
 
 
 def _checked_array(value, shape: tuple, name: str, allow_fewer_rows: bool = False) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
+    try:
+        raw = np.asarray(value)
+        if np.iscomplexobj(raw):
+            raise DemandError(f"{name}: complex values are not accelerations, angles or rates")
+        array = raw.astype(float)
+    except (TypeError, ValueError) as err:
+        if isinstance(err, DemandError):
+            raise
+        raise DemandError(f"{name}: not an array of numbers ({err})") from None
     rows_ok = array.ndim == len(shape) and (array.shape[0] <= shape[0] if allow_fewer_rows
                                              else array.shape[0] == shape[0])
     if not rows_ok or array.shape[1:] != shape[1:]:

@@ -180,6 +180,9 @@ def parse_vehicle(data: dict, source: str = "<vehicle>") -> Vehicle:
     surfaces_raw = data.get("surface")
     if not isinstance(surfaces_raw, list) or not surfaces_raw:
         raise VehicleFileError(f"{source}: no [[surface]] entries")
+    for i, entry in enumerate(surfaces_raw):
+        if not isinstance(entry, dict):
+            raise VehicleFileError(f"{source}: surface[{i}] = {entry!r}: expected a [[surface]] table")
     if len(surfaces_raw) > MAX_SURFACES:
         raise VehicleFileError(f"{source}: {len(surfaces_raw)} surfaces; at most {MAX_SURFACES} are supported")
     surfaces = tuple(_surface(s, f"{source}: surface[{i}]") for i, s in enumerate(surfaces_raw))
@@ -205,9 +208,13 @@ def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> Vehicle:
     """Read and validate a vehicle TOML file; raise :class:`VehicleFileError` with the key and value at fault."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise VehicleFileError(f"{path}: no such vehicle file") from None
+    except OSError as err:
+        raise VehicleFileError(f"{path}: cannot be read: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise VehicleFileError(f"{path}: not UTF-8 text (byte {err.start}): TOML files are UTF-8") from None
     except tomllib.TOMLDecodeError as err:
         raise VehicleFileError(f"{path}: not valid TOML: {err}") from None
     return parse_vehicle(data, str(path))

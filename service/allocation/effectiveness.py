@@ -60,8 +60,8 @@ def apply_failures(effectiveness: np.ndarray, lower_rad: np.ndarray, upper_rad: 
             continue
         centre = f.position_rad if f.kind == FailureKind.LOCKED else float(position_rad[j])
         centre = min(max(centre, lower_rad[j]), upper_rad[j])
-        lower[j] = centre - LOCK_HALF_BAND_RAD
-        upper[j] = centre + LOCK_HALF_BAND_RAD
+        lower[j] = max(centre - LOCK_HALF_BAND_RAD, lower_rad[j])   # a band at a limit stays inside it
+        upper[j] = min(centre + LOCK_HALF_BAND_RAD, upper_rad[j])
     return g, lower, upper
 
 

@@ -57,13 +57,15 @@ class MPCA:
 
     def reset(self, actuator_state: np.ndarray | None = None) -> None:
         """Start afresh (a new run): surfaces at rest at their preferred deflections unless told otherwise.
-        The solvers are made anew too, so a reset allocator computes exactly what a new one would."""
+        The solvers are made anew too, so a reset allocator computes exactly what a new one would. Reported
+        failures stay in force: they describe the vehicle, not the run (as in MOIC)."""
         self.target_solver, self.tracking_solver = self._make_solver(), self._make_solver()
         self._configured = None
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
+        failures = self.state.failures if hasattr(self, "state") else FailureSet()
         self.state = MPCAState(reference_state=None, state_estimate=np.array(x, dtype=float),
-                               last_command=np.array(x[:m], dtype=float))
+                               last_command=np.array(x[:m], dtype=float), failures=failures)
         self.last_target = self.last_tracking = None  # the last usable QPSolutions, for diagnostics
 
     def set_failure(self, failure: Failure) -> None:

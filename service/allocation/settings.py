@@ -72,7 +72,10 @@ def settings_from_mapping(cls, values: dict):
     kwargs = {}
     for name, value in values.items():
         current = getattr(base, name)
-        if hasattr(current, "__dataclass_fields__") and isinstance(value, dict):
+        if hasattr(current, "__dataclass_fields__"):
+            if not isinstance(value, dict):
+                raise ValueError(f"{cls.__name__}.{name} = {value!r}: expected a table of "
+                                 f"{type(current).__name__} settings")
             kwargs[name] = settings_from_mapping(type(current), value)
         elif isinstance(current, Enum):
             kwargs[name] = type(current)(value)
