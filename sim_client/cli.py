@@ -28,7 +28,8 @@ import time
 from pathlib import Path
 
 from service.vehicle import DEFAULT_VEHICLE, VehicleFileError
-from sim_client.report import IN_PROCESS_ALLOCATORS, CaseReport, deg, load_base_vehicle, run_case
+from service.zenoh_session import DEFAULT_ENDPOINT
+from sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
 
 PROG = "mpca-sim"
@@ -37,8 +38,8 @@ PROG = "mpca-sim"
 ALLOCATORS: dict[str, str] = {
     "mpca": "model-predictive dynamic allocation (paper §III), in-process",
     "moic": "static mixed-optimisation allocation (paper §II, eq. 5), in-process: the baseline",
+    "zenoh": "the mpca-allocator daemon over Zenoh (--connect, --id, --clock)",
 }
-assert set(ALLOCATORS) <= set(IN_PROCESS_ALLOCATORS)
 
 
 class UsageError(Exception):
@@ -68,6 +69,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allocator", choices=tuple(ALLOCATORS), default="mpca",
                    help="allocator: " + "; ".join(f"{k} = {v}" for k, v in ALLOCATORS.items())
                         + " (default: %(default)s)")
+    z = p.add_argument_group("--allocator zenoh")
+    z.add_argument("--connect", default=DEFAULT_ENDPOINT, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the allocator (or a router) to connect to (default: %(default)s)")
+    z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                   help="this session's Zenoh mode (default: %(default)s)")
+    z.add_argument("--id", default="x40a", help="vehicle id of the allocator's key expressions (default: %(default)s)")
+    z.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: wait for each command (deterministic, faster than real time); realtime: "
+                        "50 Hz wall clock, a late command is counted and the last one held (default: %(default)s)")
+    z.add_argument("--wait-allocator", type=float, default=10.0, metavar="SECONDS",
+                   help="how long to wait for the allocator's liveliness before giving up (default: %(default)s)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
                    help="simulated time in s (default: the scenario's duration_s, 50 s for the built-in cases)")
     p.add_argument("--vehicle", type=Path, metavar="FILE.toml",
@@ -150,6 +162,43 @@ def format_summary(rep: CaseReport) -> str:
     return "\n".join(lines)
 
 
+def _zenoh_link(args, base, scenario):
+    """(session, ZenohLink) to the allocator, which must be alive and model this run's actuators."""
+    from service.zenoh_session import open_session
+    from sim_client.loop import scenario_vehicle
+    from sim_client.zenoh_link import ZenohLink
+    try:
+        session = open_session(args.zenoh_mode, connect=[args.connect], retry_s=args.wait_allocator)
+    except Exception as err:   # zenoh's own error type: a bad endpoint
+        raise UsageError(f"cannot open a Zenoh session to {args.connect}: {err}") from None
+    link = ZenohLink(session, scenario_vehicle(scenario, base), args.id, clock=args.clock)
+    if not link.wait_for_allocator(args.wait_allocator):
+        link.close()
+        session.close()
+        raise UsageError(f"no allocator {args.id!r} alive at {args.connect} after {args.wait_allocator:g} s "
+                         f"(start one: mpca-allocator --id {args.id})")
+    mismatch = link.model_mismatch()
+    if mismatch is not None:
+        link.close()
+        session.close()
+        v = scenario_vehicle(scenario, base)
+        groups = {s.group: s.omega_n_rad_s for s in v.surfaces}
+        raise UsageError(f"{mismatch} (start it with --actuators {v.surfaces[0].zeta:g},{groups['wing']:g},"
+                         f"{groups['tail']:g},{groups['body']:g})")
+    return session, link
+
+
+def format_link(link) -> str:
+    """The transport's part of the summary: demand-to-command latency and what went wrong."""
+    import numpy as np
+    s = link.stats
+    lat = np.array(s.latencies_s) * 1e3 if s.latencies_s else np.zeros(1)
+    p50, p99 = np.percentile(lat, [50, 99])
+    return (f"link        zenoh {link.clock}: demand->command p50 {p50:.3f} ms, p99 {p99:.3f} ms; "
+            f"{s.late} late, {s.lost} lost, {s.held_allocator_away} held while the allocator was away; "
+            f"allocator fallbacks {s.fallbacks}, deadline misses {s.deadline_misses}")
+
+
 def _load(args) -> tuple:
     try:
         base = load_base_vehicle(args.vehicle)
@@ -196,9 +245,19 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    session = link = None
+    if args.allocator == "zenoh":
+        try:
+            session, link = _zenoh_link(args, base, scenario)
+        except UsageError as err:
+            print(f"{PROG}: error: {err}", file=sys.stderr)
+            if session is not None:
+                session.close()
+            return 2
     bar = ProgressBar(sys.stderr) if (not args.no_progress and sys.stderr.isatty()) else None
     try:
-        rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar)
+        rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar,
+                       link=link)
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
@@ -208,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
         if bar is not None:
             bar.close()
     print(format_summary(rep))
+    if link is not None:
+        print(format_link(link))
+        link.close()
+        session.close()
     if args.json is not None:
         try:
             args.json.write_text(json.dumps(rep.to_json(), indent=2, allow_nan=False) + "\n")

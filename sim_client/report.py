@@ -182,17 +182,19 @@ class CaseReport:
 
 
 def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
-             predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None) -> CaseReport:
-    """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS).
+             predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None,
+             link=None) -> CaseReport:
+    """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS),
+    or with ``link`` (an allocator link built for the scenario's vehicle, e.g. over Zenoh) when given.
 
     ``duration_s`` None: the scenario's own duration. ``base_vehicle`` None: the default vehicle file.
     """
-    if method not in IN_PROCESS_ALLOCATORS:
+    if link is None and method not in IN_PROCESS_ALLOCATORS:
         raise ValueError(f"unknown allocator {method!r}; expected one of {IN_PROCESS_ALLOCATORS}")
     base = load_vehicle() if base_vehicle is None else base_vehicle
     vehicle = scenario_vehicle(scenario, base)
     with native_stdout_to_stderr():
-        link = RecordingLink(Allocator(vehicle, method))  # (and its first step: see RecordingLink.step)
+        link = RecordingLink(Allocator(vehicle, method) if link is None else link)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
                  predict_flow_angles=predict_flow_angles)

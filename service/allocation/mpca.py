@@ -60,13 +60,29 @@ class MPCA:
         The solvers are made anew too, so a reset allocator computes exactly what a new one would. Reported
         failures stay in force: they describe the vehicle, not the run (as in MOIC)."""
         self.target_solver, self.tracking_solver = self._make_solver(), self._make_solver()
-        self._configured = None
+        self._configured = self._time_limit = None
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
         failures = self.state.failures if hasattr(self, "state") else FailureSet()
         self.state = MPCAState(reference_state=None, state_estimate=np.array(x, dtype=float),
                                last_command=np.array(x[:m], dtype=float), failures=failures)
         self.last_target = self.last_tracking = None  # the last usable QPSolutions, for diagnostics
+
+    def prepare(self) -> None:
+        """Set both solvers up now on the QPs as they stand, so that the next step pays no set-up cost
+        (the deadline monitor does this when it warms up)."""
+        for solver, problem in ((self.target_solver, self.target), (self.tracking_solver, self.tracking)):
+            if isinstance(solver, OsqpSolver) and not solver.is_set_up:
+                solver.setup(problem.qp)
+
+    def set_time_limit(self, seconds: float | None) -> None:
+        """OSQP's wall-clock limit for each of the two QPs (None: none). The deadline monitor sets it; a QP
+        stopped by it returns its last iterate, projected onto the limits, with status TIME_LIMIT."""
+        limit = self.settings.osqp.time_limit if seconds is None else seconds
+        if limit != getattr(self, "_time_limit", None):
+            self._time_limit = limit
+            self.target_solver.update_settings(time_limit=limit)
+            self.tracking_solver.update_settings(time_limit=limit)
 
     def set_failure(self, failure: Failure) -> None:
         validate_failure(failure, self.vehicle.m)

@@ -173,6 +173,7 @@ class OsqpSolver:
     def __init__(self, settings: OsqpSettings = OsqpSettings()):
         self.settings = settings
         self._osqp: osqp.OSQP | None = None
+        self._overrides: dict = {}   # settings changed before setup
 
     def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
         """Solve, after pushing the new vectors (and matrix values if ``matrices_changed``).
@@ -180,10 +181,7 @@ class OsqpSolver:
         OSQP starts from its previous primal and dual solution. We measured that better than the previous
         solution shifted one step along the horizon (target QP: 10 iterations against 25, closed loop T2-6)."""
         if self._osqp is None:
-            self._osqp = osqp.OSQP()
-            self._osqp.setup(qp.P, qp.q, qp.A, qp.lb, qp.ub,
-                             **{f.name: getattr(self.settings, f.name) for f in fields(self.settings)})
-            self._solver = self._osqp._solver
+            self.setup(qp)
         else:
             # The extension's own update/solve: the Python wrapper's copies and bookkeeping (for derivatives,
             # which we never take) cost more than the update itself at this size.
@@ -198,7 +196,20 @@ class OsqpSolver:
             status = SolveStatus.FAILED
         return QPSolution(z=z, y=y, status=status, iterations=int(info.iter), objective=float(info.obj_val))
 
+    def setup(self, qp: QuadraticProgram) -> None:
+        """Set OSQP up on ``qp`` now (otherwise the first solve does): scaling and the first factorisation."""
+        self._osqp = osqp.OSQP()
+        settings = {f.name: getattr(self.settings, f.name) for f in fields(self.settings)}
+        self._osqp.setup(qp.P, qp.q, qp.A, qp.lb, qp.ub, **(settings | self._overrides))
+        self._solver = self._osqp._solver
+
+    @property
+    def is_set_up(self) -> bool:
+        return self._osqp is not None
+
     def update_settings(self, **settings) -> None:
         """Change settings between solves (e.g. ``time_limit``, ``max_iter`` from the deadline monitor)."""
-        if self._osqp is not None:
+        if self._osqp is None:
+            self._overrides.update(settings)
+        else:
             self._osqp.update_settings(**settings)

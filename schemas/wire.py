@@ -1,0 +1,516 @@
+"""The one parser and encoder of the wire (DESIGN.md §5, §7), shared by the Zenoh and UDP transports.
+
+Every Zenoh sample and every UDP datagram (a *packet*) carries one or more whole MAVLink 2 frames of the
+``mpca.xml`` dialect. :func:`parse_packet` turns a packet into messages or raises :class:`WireError` with a
+:class:`RejectCause`; the ``decode_*`` functions check the messages against the vehicle (m surfaces) and return
+domain objects; the ``encode_*`` functions build packets. Nothing here touches sockets or clocks.
+
+Decisions:
+
+* Sources. Frames are sent with the constants below; decoders accept any sysid/compid. The allocator plays
+  the vehicle's autopilot for tools that know only common.xml (it is the component that commands the surfaces,
+  sender of HEARTBEAT and HIL_ACTUATOR_CONTROLS), so it is sysid 1, compid ``MAV_COMP_ID_AUTOPILOT1``; the
+  simulator is a separate component of the same system, compid ``MAV_COMP_ID_USER1``.
+* Header seq (uint8). Demand-bundle and command frames carry the low byte of the step sequence; failure and
+  status frames carry ``link_seq`` (default 0).
+* Padding. Unused entries (effectiveness columns, actuator entries, command entries m..7; preview rows n..9)
+  must be exactly 0: a non-zero one means the sender packed with the wrong stride, and is rejected as
+  BAD_DIMENSION.
+* Check order, first failure wins: frame level (BAD_CRC, UNKNOWN_ID, INCOMPLETE, OTHER), bundle structure
+  (INCOMPLETE, OTHER), counts (BAD_DIMENSION), values (NOT_FINITE), padding (BAD_DIMENSION), ranges and enum
+  values (OTHER). Sequence order (SEQUENCE_BACKWARDS) needs state and is the daemon's check.
+* Parsing uses a fresh robust-parsing pymavlink parser per packet (safe from any thread); pymavlink's
+  ``MAV_IGNORE_CRC`` switch is forced off. Signed frames are accepted without checking the signature.
+* A demand without preview (n = 0) decodes with ``preview=None``; without actuator state, ``actuator_state=None``.
+* Encoders check shapes and integer ranges (ValueError) but not finiteness: a NaN is sent as NaN and the
+  receiver rejects it. Values beyond float32 range become ±inf.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import Enum, IntEnum, IntFlag
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from service.allocation.types import Demand, Failure, FailureKind
+
+from . import mavlink_mpca as mav
+
+# pymavlink's MAV_IGNORE_CRC environment switch would let corrupt frames through: never on this wire.
+mav.MAVLINK_IGNORE_CRC = 0
+
+MAX_SURFACES = 8
+MAX_PREVIEW = 10
+AXES = 3
+
+SIM_SYSID = 1
+SIM_COMPID = mav.MAV_COMP_ID_USER1            # 25
+ALLOCATOR_SYSID = 1
+ALLOCATOR_COMPID = mav.MAV_COMP_ID_AUTOPILOT1  # 1
+
+MAVLinkMessage = mav.MAVLink_message
+
+
+class RejectCause(IntEnum):
+    """Why an input is rejected; mirrors MPCA_REJECT_CAUSE (index of rejected_by_cause)."""
+
+    BAD_CRC = 0
+    UNKNOWN_ID = 1
+    NOT_FINITE = 2
+    BAD_DIMENSION = 3
+    SEQUENCE_BACKWARDS = 4
+    UNKNOWN_SURFACE = 5
+    INCOMPLETE = 6
+    OTHER = 7
+
+
+class Method(IntEnum):
+    """What produced a command; mirrors MPCA_METHOD."""
+
+    MPCA = 1
+    MOIC = 2
+    HOLD = 3
+
+    @classmethod
+    def from_name(cls, name: str) -> "Method":
+        """``"mpca"`` / ``"moic"`` / ``"hold"`` (AllocationResult.method) to the enum; ValueError otherwise."""
+        try:
+            return cls[name.upper()]
+        except KeyError:
+            raise ValueError(f"unknown method {name!r}; expected one of {[m.name.lower() for m in cls]}") from None
+
+
+class StatusFlags(IntFlag):
+    """Flags of a surface-commands message; mirrors MPCA_STATUS_FLAGS."""
+
+    NONE = 0
+    FALLBACK = 1
+    DEADLINE_MISS = 2
+    STALE = 4
+    SOLVER_INACCURATE = 8
+    SATURATED = 16
+    INPUT_REJECTED = 32
+    FAILURE_ACTIVE = 64
+
+
+class DemandFlags(IntFlag):
+    """Flags of a demand bundle; mirrors MPCA_DEMAND_FLAGS."""
+
+    NONE = 0
+    HAS_ACTUATOR_STATE = 1
+    NEW_RUN = 2
+    LOCKSTEP = 4
+
+
+class PacketKind(Enum):
+    """What a packet carries (see :func:`classify`)."""
+
+    DEMAND = "demand"        # a demand bundle (decode_demand)
+    FAILURE = "failure"      # one or more MPCA_FAILURE (decode_failure each)
+    COMMANDS = "commands"    # MPCA_SURFACE_COMMANDS (decode_commands)
+    STATUS = "status"        # MPCA_ALLOCATOR_STATUS (decode_status)
+    STANDARD = "standard"    # common.xml messages only (HEARTBEAT, COMMAND_LONG, ...)
+
+
+class WireError(ValueError):
+    """A packet or message that must be rejected; ``cause`` says why (counted per cause)."""
+
+    def __init__(self, cause: RejectCause, message: str) -> None:
+        self.cause = RejectCause(cause)
+        super().__init__(f"{self.cause.name}: {message}")
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+
+_BUNDLE_IDS = (mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE,
+               mav.MAVLINK_MSG_ID_MPCA_DEMAND)
+_KIND_BY_ID = {**{i: PacketKind.DEMAND for i in _BUNDLE_IDS},
+               mav.MAVLINK_MSG_ID_MPCA_FAILURE: PacketKind.FAILURE,
+               mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS: PacketKind.COMMANDS,
+               mav.MAVLINK_MSG_ID_MPCA_ALLOCATOR_STATUS: PacketKind.STATUS}
+
+
+def _new_parser() -> mav.MAVLink:
+    parser = mav.MAVLink(None)
+    parser.robust_parsing = True  # bad data comes back as BAD_DATA messages instead of exceptions
+    return parser
+
+
+def _bad_data_cause(reason: str) -> RejectCause:
+    if "CRC" in reason:
+        return RejectCause.BAD_CRC
+    if "prefix" in reason or "length" in reason:
+        return RejectCause.INCOMPLETE
+    return RejectCause.OTHER
+
+
+def parse_packet(data: bytes) -> list[MAVLinkMessage]:
+    """All frames of one packet, in order; WireError on the first frame that is not a valid MAVLink 2 frame.
+
+    Causes: BAD_CRC (CRC or CRC_EXTRA mismatch: corrupt, or a peer built from another schema), UNKNOWN_ID (id not
+    in the dialect), INCOMPLETE (empty packet, bytes that are not a frame, a frame cut short, a MAVLink 1 frame),
+    OTHER (anything else the codec refuses). Raises nothing but WireError for any byte string.
+    """
+    data = bytes(data)
+    if not data:
+        raise WireError(RejectCause.INCOMPLETE, "empty packet")
+    parser = _new_parser()
+    try:
+        messages = parser.parse_buffer(data) or []
+        leftover = parser.buf_len()
+    except Exception as exc:  # defensive: robust parsing should never raise
+        raise WireError(RejectCause.OTHER, f"codec error: {exc}") from exc
+    for index, msg in enumerate(messages):
+        if msg.get_msgId() == mav.MAVLINK_MSG_ID_BAD_DATA:
+            cause = _bad_data_cause(str(getattr(msg, "reason", "")))
+            raise WireError(cause, f"frame {index}: {msg.reason}")
+        if msg.get_msgId() == mav.MAVLINK_MSG_ID_UNKNOWN:
+            raise WireError(RejectCause.UNKNOWN_ID, f"frame {index}: message {msg.get_type()} not in the dialect")
+        if msg.get_msgbuf()[0] != mav.PROTOCOL_MARKER_V2:
+            raise WireError(RejectCause.INCOMPLETE, f"frame {index}: MAVLink 1 frame ({msg.get_type()}); "
+                                                    "this wire carries MAVLink 2 only")
+    if leftover:
+        raise WireError(RejectCause.INCOMPLETE, f"{leftover} trailing byte(s) after {len(messages)} whole "
+                                                "frame(s): a frame cut short")
+    return messages
+
+
+def classify(messages: Sequence[MAVLinkMessage]) -> PacketKind:
+    """The kind of a parsed packet; WireError(INCOMPLETE) if empty, WireError(OTHER) if it mixes kinds."""
+    if not messages:
+        raise WireError(RejectCause.INCOMPLETE, "no messages")
+    kinds = {_KIND_BY_ID.get(m.get_msgId(), PacketKind.STANDARD) for m in messages}
+    if len(kinds) != 1:
+        names = ", ".join(m.get_type() for m in messages)
+        raise WireError(RejectCause.OTHER, f"packet mixes message kinds: {names}")
+    return kinds.pop()
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+
+def _packer(sysid: int, compid: int, seq: int) -> mav.MAVLink:
+    packer = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+    packer.seq = seq & 0xFF
+    return packer
+
+
+def _check_uint(name: str, value: int, bits: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value < (1 << bits):
+        raise ValueError(f"{name} must be an integer in [0, 2**{bits}), got {value!r}")
+    return int(value)
+
+
+def _f32(values, shape: tuple[int, ...], name: str) -> np.ndarray:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    with np.errstate(over="ignore"):
+        return arr.astype(np.float32)
+
+
+def _padded(arr: np.ndarray, rows: int, cols: int) -> list[float]:
+    """``arr`` (r, c) zero-padded to (rows, cols), row-major, as Python floats."""
+    out = np.zeros((rows, cols), dtype=np.float32)
+    out[: arr.shape[0], : arr.shape[1]] = arr
+    return out.ravel().tolist()
+
+
+def _expect(message: MAVLinkMessage, msg_id: int) -> None:
+    if message.get_msgId() != msg_id:
+        raise WireError(RejectCause.OTHER, f"expected {mav.mavlink_map[msg_id].msgname}, got {message.get_type()}")
+
+
+def _finite(name: str, values: Iterable[float]) -> None:
+    if not all(math.isfinite(v) for v in values):
+        raise WireError(RejectCause.NOT_FINITE, f"{name} has a NaN or infinite value")
+
+
+def _zero_padding(name: str, values: Sequence[float], used: int) -> None:
+    if any(v != 0 for v in values[used:]):
+        raise WireError(RejectCause.BAD_DIMENSION, f"{name}: unused entries {used}.. must be 0 (wrong stride?)")
+
+
+def _check_m(m: int) -> int:
+    if not 1 <= int(m) <= MAX_SURFACES:
+        raise ValueError(f"surface count m must be 1..{MAX_SURFACES}, got {m}")
+    return int(m)
+
+
+# ---------------------------------------------------------------------------------------------- demand
+
+@dataclass(frozen=True)
+class DemandPacket:
+    """A decoded demand bundle: the step's identity, flight condition θ and the :class:`Demand`."""
+
+    run_id: int
+    sequence: int
+    time_usec: int
+    new_run: bool
+    theta: tuple[float, float, float]   # Mach, alpha (rad), dynamic pressure (Pa)
+    demand: Demand
+    lockstep: bool = False              # the simulator waits for each command
+
+
+def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, time_usec: int,
+                  theta: Sequence[float] = (0.0, 0.0, 0.0), new_run: bool = False, lockstep: bool = False) -> bytes:
+    """The demand-bundle packet: MPCA_EFFECTIVENESS, MPCA_ACTUATOR_STATE (if the demand has one), MPCA_DEMAND.
+
+    ``sequence`` defaults to ``demand.sequence``. ValueError for shapes the wire cannot carry
+    (m outside 1..8, preview longer than 10, actuator state not 2m) or integers out of range.
+    """
+    seq = _check_uint("sequence", demand.sequence if sequence is None else sequence, 32)
+    run = _check_uint("run_id", run_id, 32)
+    t_us = _check_uint("time_usec", time_usec, 64)
+    g = np.asarray(demand.effectiveness, dtype=np.float64)
+    if g.ndim != 2 or g.shape[0] != AXES or not 1 <= g.shape[1] <= MAX_SURFACES:
+        raise ValueError(f"effectiveness must be (3, m) with 1 <= m <= {MAX_SURFACES}, got {g.shape}")
+    m = g.shape[1]
+    g32 = _f32(g, (AXES, m), "effectiveness")
+    y32 = _f32(demand.y_des, (AXES,), "y_des")
+    th32 = _f32(theta, (3,), "theta")
+    preview = np.zeros((0, AXES)) if demand.preview is None else np.asarray(demand.preview, dtype=np.float64)
+    if preview.ndim != 2 or preview.shape[1] != AXES or preview.shape[0] > MAX_PREVIEW:
+        raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW}, got {preview.shape}")
+    p32 = _f32(preview, preview.shape, "preview")
+    flags = (DemandFlags.NEW_RUN if new_run else DemandFlags.NONE) | (DemandFlags.LOCKSTEP if lockstep else 0)
+    packer = _packer(SIM_SYSID, SIM_COMPID, seq)
+    frames = [mav.MAVLink_mpca_effectiveness_message(t_us, run, seq, m, th32.tolist(),
+                                                     _padded(g32, AXES, MAX_SURFACES)).pack(packer)]
+    if demand.actuator_state is not None:
+        x32 = _f32(demand.actuator_state, (2 * m,), "actuator_state")
+        position, rate = _padded(x32[None, :m], 1, MAX_SURFACES), _padded(x32[None, m:], 1, MAX_SURFACES)
+        frames.append(mav.MAVLink_mpca_actuator_state_message(t_us, run, seq, m, position, rate).pack(packer))
+        flags |= DemandFlags.HAS_ACTUATOR_STATE
+    frames.append(mav.MAVLink_mpca_demand_message(t_us, run, seq, int(flags), p32.shape[0], y32.tolist(),
+                                                  _padded(p32, MAX_PREVIEW, AXES)).pack(packer))
+    return b"".join(frames)
+
+
+_DEMAND_FLAGS_ALL = sum(int(flag) for flag in DemandFlags)
+
+
+def _bundle_parts(messages: Sequence[MAVLinkMessage]):
+    by_id: dict[int, MAVLinkMessage] = {}
+    for msg in messages:
+        msg_id = msg.get_msgId()
+        if msg_id not in _BUNDLE_IDS:
+            raise WireError(RejectCause.OTHER, f"{msg.get_type()} in a demand bundle")
+        if msg_id in by_id:
+            raise WireError(RejectCause.OTHER, f"{msg.get_type()} twice in a demand bundle")
+        by_id[msg_id] = msg
+    eff = by_id.get(mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS)
+    act = by_id.get(mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE)
+    dem = by_id.get(mav.MAVLINK_MSG_ID_MPCA_DEMAND)
+    if eff is None or dem is None:
+        missing = [n for n, x in (("MPCA_EFFECTIVENESS", eff), ("MPCA_DEMAND", dem)) if x is None]
+        raise WireError(RejectCause.INCOMPLETE, f"demand bundle without {' and '.join(missing)}")
+    if dem.flags & ~_DEMAND_FLAGS_ALL:
+        raise WireError(RejectCause.OTHER, f"unknown demand flag bits 0x{dem.flags:02x}")
+    has_state = bool(dem.flags & DemandFlags.HAS_ACTUATOR_STATE)
+    if has_state and act is None:
+        raise WireError(RejectCause.INCOMPLETE, "HAS_ACTUATOR_STATE set but no MPCA_ACTUATOR_STATE in the bundle")
+    if act is not None and not has_state:
+        raise WireError(RejectCause.OTHER, "MPCA_ACTUATOR_STATE in the bundle but HAS_ACTUATOR_STATE not set")
+    for part in (eff, act):
+        if part is not None and (part.run_id, part.sequence, part.time_usec) != (dem.run_id, dem.sequence,
+                                                                                  dem.time_usec):
+            raise WireError(RejectCause.INCOMPLETE,
+                            f"{part.get_type()} is for run {part.run_id} step {part.sequence} t={part.time_usec} us, "
+                            f"MPCA_DEMAND for run {dem.run_id} step {dem.sequence} t={dem.time_usec} us")
+    return eff, act, dem
+
+
+def decode_demand(messages: Sequence[MAVLinkMessage], m: int) -> DemandPacket:
+    """Check a parsed demand bundle against a vehicle of ``m`` surfaces and return it as a :class:`DemandPacket`.
+
+    WireError causes: INCOMPLETE (effectiveness or demand missing, actuator state announced but missing, parts for
+    different run/sequence/time), BAD_DIMENSION (surface_count != m, preview_count > 10, non-zero padding),
+    NOT_FINITE (NaN/inf anywhere in the bundle), OTHER (foreign or duplicate messages, unknown flag bits).
+    """
+    m = _check_m(m)
+    eff, act, dem = _bundle_parts(messages)
+    for part in (eff, act):
+        if part is not None and part.surface_count != m:
+            raise WireError(RejectCause.BAD_DIMENSION,
+                            f"{part.get_type()}.surface_count = {part.surface_count}, the vehicle has {m}")
+    n = dem.preview_count
+    if n > MAX_PREVIEW:
+        raise WireError(RejectCause.BAD_DIMENSION, f"preview_count = {n} > {MAX_PREVIEW}")
+    _finite("theta", eff.theta)
+    _finite("effectiveness", eff.effectiveness)
+    _finite("y_des", dem.y_des)
+    _finite("preview", dem.preview)
+    if act is not None:
+        _finite("actuator position", act.position)
+        _finite("actuator rate", act.rate)
+    g_full = np.array(eff.effectiveness, dtype=np.float64).reshape(AXES, MAX_SURFACES)
+    if np.any(g_full[:, m:]):
+        raise WireError(RejectCause.BAD_DIMENSION, f"effectiveness columns {m}..7 must be 0 (wrong stride?)")
+    _zero_padding("preview", dem.preview, AXES * n)
+    state = None
+    if act is not None:
+        _zero_padding("actuator position", act.position, m)
+        _zero_padding("actuator rate", act.rate, m)
+        state = np.array(list(act.position[:m]) + list(act.rate[:m]), dtype=np.float64)
+    preview = np.array(dem.preview[: AXES * n], dtype=np.float64).reshape(n, AXES) if n else None
+    demand = Demand(y_des=np.array(dem.y_des, dtype=np.float64), effectiveness=g_full[:, :m].copy(),
+                    preview=preview, actuator_state=state, sequence=dem.sequence)
+    return DemandPacket(run_id=dem.run_id, sequence=dem.sequence, time_usec=dem.time_usec,
+                        new_run=bool(dem.flags & DemandFlags.NEW_RUN), theta=tuple(float(v) for v in eff.theta),
+                        demand=demand, lockstep=bool(dem.flags & DemandFlags.LOCKSTEP))
+
+
+# ---------------------------------------------------------------------------------------------- failure
+
+def encode_failure(failure: Failure, *, run_id: int, time_usec: int, link_seq: int = 0) -> bytes:
+    """One MPCA_FAILURE frame for ``failure`` (sent by the simulator)."""
+    surface = _check_uint("surface", failure.surface, 8)
+    kind = int(FailureKind(failure.kind))
+    values = _f32([failure.position_rad, failure.loss_fraction], (2,), "position_rad/loss_fraction").tolist()
+    msg = mav.MAVLink_mpca_failure_message(_check_uint("time_usec", time_usec, 64), _check_uint("run_id", run_id, 32),
+                                           surface, kind, values[0], values[1])
+    return msg.pack(_packer(SIM_SYSID, SIM_COMPID, link_seq))
+
+
+def decode_failure(message: MAVLinkMessage, m: int) -> tuple[int, Failure]:
+    """``(run_id, Failure)`` from one MPCA_FAILURE, checked against a vehicle of ``m`` surfaces.
+
+    WireError causes: UNKNOWN_SURFACE (surface >= m), NOT_FINITE (position or loss_fraction), OTHER (not an
+    MPCA_FAILURE, unknown kind, loss_fraction outside [0, 1]).
+    """
+    m = _check_m(m)
+    _expect(message, mav.MAVLINK_MSG_ID_MPCA_FAILURE)
+    if message.surface >= m:
+        raise WireError(RejectCause.UNKNOWN_SURFACE, f"failure for surface {message.surface}; the vehicle has {m} "
+                                                     f"(0..{m - 1})")
+    _finite("failure position/loss_fraction", (message.position, message.loss_fraction))
+    try:
+        kind = FailureKind(message.kind)
+    except ValueError:
+        raise WireError(RejectCause.OTHER, f"unknown failure kind {message.kind}") from None
+    if not 0.0 <= message.loss_fraction <= 1.0:
+        raise WireError(RejectCause.OTHER, f"loss_fraction {message.loss_fraction} outside [0, 1]")
+    return message.run_id, Failure(surface=message.surface, kind=kind, position_rad=float(message.position),
+                                   loss_fraction=float(message.loss_fraction))
+
+
+# ---------------------------------------------------------------------------------------------- commands
+
+_STATUS_FLAGS_ALL = sum(int(flag) for flag in StatusFlags)
+
+@dataclass(frozen=True)
+class CommandsReport:
+    """The allocator's answer to one demand (MPCA_SURFACE_COMMANDS); arrays have m entries."""
+
+    time_usec: int                 # echo of the demand's
+    run_id: int                    # echo of the demand's
+    sequence: int                  # echo of the demand's
+    command_rad: np.ndarray        # (m,)
+    unallocated: np.ndarray        # (3,) rad/s²
+    saturation: np.ndarray         # (m,) uint8, Saturation bits
+    method: Method
+    status_flags: StatusFlags = StatusFlags.NONE
+    iterations: int = 0
+    compute_time_us: int = 0       # demand arrival to publication
+
+
+def encode_commands(report: CommandsReport) -> bytes:
+    """One MPCA_SURFACE_COMMANDS frame (sent by the allocator)."""
+    cmd = np.asarray(report.command_rad, dtype=np.float64)
+    m = cmd.shape[0] if cmd.ndim == 1 else 0
+    if not 1 <= m <= MAX_SURFACES:
+        raise ValueError(f"command_rad must be (m,) with 1 <= m <= {MAX_SURFACES}, got {cmd.shape}")
+    sat = np.asarray(report.saturation)
+    if sat.shape != (m,) or np.any((sat < 0) | (sat > 15)):
+        raise ValueError(f"saturation must be (m,) = ({m},) of Saturation bits 0..15, got {sat!r}")
+    seq = _check_uint("sequence", report.sequence, 32)
+    msg = mav.MAVLink_mpca_surface_commands_message(
+        _check_uint("time_usec", report.time_usec, 64), _check_uint("run_id", report.run_id, 32), seq, m,
+        _padded(_f32(cmd, (m,), "command_rad")[None, :], 1, MAX_SURFACES),
+        _f32(report.unallocated, (AXES,), "unallocated").tolist(),
+        [int(s) for s in sat] + [0] * (MAX_SURFACES - m), int(Method(report.method)),
+        _check_uint("status_flags", int(report.status_flags), 16), _check_uint("iterations", report.iterations, 16),
+        _check_uint("compute_time_us", report.compute_time_us, 32))
+    return msg.pack(_packer(ALLOCATOR_SYSID, ALLOCATOR_COMPID, seq))
+
+
+def decode_commands(message: MAVLinkMessage, m: int | None = None) -> CommandsReport:
+    """A :class:`CommandsReport` from one MPCA_SURFACE_COMMANDS (``m``, if given, must match surface_count).
+
+    WireError causes: BAD_DIMENSION (surface_count outside 1..8 or != m, non-zero padding), NOT_FINITE,
+    OTHER (not that message, unknown method, flag or saturation bits).
+    """
+    _expect(message, mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS)
+    count = message.surface_count
+    if not 1 <= count <= MAX_SURFACES or (m is not None and count != _check_m(m)):
+        raise WireError(RejectCause.BAD_DIMENSION, f"surface_count = {count}" + (f", the vehicle has {m}" if m else ""))
+    _finite("command", message.command)
+    _finite("unallocated", message.unallocated)
+    _zero_padding("command", message.command, count)
+    _zero_padding("saturation", message.saturation, count)
+    try:
+        method = Method(message.method)
+    except ValueError:
+        raise WireError(RejectCause.OTHER, f"unknown method {message.method}") from None
+    if message.status_flags & ~_STATUS_FLAGS_ALL or any(s > 15 for s in message.saturation):
+        raise WireError(RejectCause.OTHER, f"unknown status flag or saturation bits: 0x{message.status_flags:04x}, "
+                                           f"{list(message.saturation)}")
+    return CommandsReport(time_usec=message.time_usec, run_id=message.run_id, sequence=message.sequence,
+                          command_rad=np.array(message.command[:count], dtype=np.float64),
+                          unallocated=np.array(message.unallocated, dtype=np.float64),
+                          saturation=np.array(message.saturation[:count], dtype=np.uint8), method=method,
+                          status_flags=StatusFlags(message.status_flags), iterations=message.iterations,
+                          compute_time_us=message.compute_time_us)
+
+
+# ---------------------------------------------------------------------------------------------- status
+
+@dataclass(frozen=True)
+class StatusReport:
+    """Allocator health (MPCA_ALLOCATOR_STATUS); counters cumulative, received = answered + rejected."""
+
+    time_usec: int
+    steps: int = 0
+    received: int = 0
+    answered: int = 0
+    rejected: int = 0
+    rejected_by_cause: tuple[int, ...] = (0,) * len(RejectCause)   # indexed by RejectCause
+    deadline_misses: int = 0
+    fallbacks: int = 0
+    stale_holds: int = 0
+    compute_p50_us: int = 0
+    compute_p99_us: int = 0
+    failure_mask: int = 0          # bit j: surface j failed
+    method: Method = Method.MPCA   # configured method
+
+
+_STATUS_COUNTERS = ("steps", "received", "answered", "rejected", "deadline_misses", "fallbacks", "stale_holds",
+                    "compute_p50_us", "compute_p99_us")
+
+
+def encode_status(report: StatusReport, *, link_seq: int = 0) -> bytes:
+    """One MPCA_ALLOCATOR_STATUS frame (sent by the allocator)."""
+    by_cause = tuple(report.rejected_by_cause)
+    if len(by_cause) != len(RejectCause):
+        raise ValueError(f"rejected_by_cause must have {len(RejectCause)} entries, got {len(by_cause)}")
+    counters = {name: _check_uint(name, getattr(report, name), 32) for name in _STATUS_COUNTERS}
+    msg = mav.MAVLink_mpca_allocator_status_message(
+        time_usec=_check_uint("time_usec", report.time_usec, 64),
+        rejected_by_cause=[_check_uint("rejected_by_cause", c, 32) for c in by_cause],
+        failure_mask=_check_uint("failure_mask", report.failure_mask, 8), method=int(Method(report.method)),
+        **counters)
+    return msg.pack(_packer(ALLOCATOR_SYSID, ALLOCATOR_COMPID, link_seq))
+
+
+def decode_status(message: MAVLinkMessage) -> StatusReport:
+    """A :class:`StatusReport` from one MPCA_ALLOCATOR_STATUS; WireError(OTHER) for another message or method."""
+    _expect(message, mav.MAVLINK_MSG_ID_MPCA_ALLOCATOR_STATUS)
+    try:
+        method = Method(message.method)
+    except ValueError:
+        raise WireError(RejectCause.OTHER, f"unknown method {message.method}") from None
+    return StatusReport(time_usec=message.time_usec, rejected_by_cause=tuple(message.rejected_by_cause),
+                        failure_mask=message.failure_mask, method=method,
+                        **{name: getattr(message, name) for name in _STATUS_COUNTERS})

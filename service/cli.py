@@ -1,0 +1,108 @@
+"""``mpca-allocator``: the allocator daemon for one vehicle over Zenoh (DESIGN.md §5-§8)."""
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+
+from .allocation.settings import MPCASettings
+from .daemon import AllocatorDaemon, config_document
+from .monitor import StepMonitor
+from .vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
+from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
+
+
+class SlowedAllocator:
+    """The primary allocator made slow on purpose (``--inject-delay-ms``), to exercise the fallbacks."""
+
+    def __init__(self, inner, delay_s: float):
+        self.inner, self.delay_s = inner, delay_s
+
+    def step(self, demand):
+        time.sleep(self.delay_s)
+        return self.inner.step(demand)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mpca-allocator",
+        description="Allocator daemon: subscribes to mpca/<id>/demand and mpca/<id>/failure over Zenoh, "
+                    "answers each demand on mpca/<id>/surfaces within the step budget (MPCA, falling back "
+                    "to MOIC, then to holding the last command), publishes mpca/<id>/status at 5 Hz.")
+    p.add_argument("--vehicle", default=str(DEFAULT_VEHICLE), help="vehicle file (default: %(default)s)")
+    p.add_argument("--id", default="x40a", help="vehicle id in the key expressions (default: %(default)s)")
+    p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on, repeatable (default: {DEFAULT_ENDPOINT} in peer and "
+                        "router mode, none in client mode)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. a router's tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--mode", choices=MODES, default="peer", help="Zenoh mode (default: %(default)s)")
+    p.add_argument("--connect-timeout", type=float, default=10.0, metavar="SECONDS",
+                   help="client mode: keep trying to reach the router this long (default: %(default)s)")
+    p.add_argument("--method", choices=("mpca", "moic"), default="mpca",
+                   help="primary allocator; MOIC is always the fallback (default: %(default)s)")
+    p.add_argument("--budget-ms", type=float, default=20.0,
+                   help="step budget from a demand's arrival to its command, ms (default: %(default)s)")
+    p.add_argument("--actuators", metavar="ZETA,W,T,B", default=None,
+                   help="override the vehicle file's actuators: damping ζ for all, natural frequencies in rad/s "
+                        "for wing, tail and body surfaces (the paper's tables), e.g. 0.7,12,8,5")
+    p.add_argument("--inject-delay-ms", type=float, default=0.0,
+                   help="testing: make the primary this many ms slower per step (default: 0)")
+    p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        vehicle = load_vehicle(args.vehicle)
+    except VehicleFileError as err:
+        print(f"mpca-allocator: {err}", file=sys.stderr)
+        return 2
+    if args.actuators is not None:
+        try:
+            zeta, wing, tail, body = (float(x) for x in args.actuators.split(","))
+            if min(zeta, wing, tail, body) <= 0:
+                raise ValueError
+        except ValueError:
+            print(f"mpca-allocator: --actuators {args.actuators!r}: expected four positive numbers ZETA,W,T,B",
+                  file=sys.stderr)
+            return 2
+        vehicle = vehicle.with_actuators(zeta, {"wing": wing, "tail": tail, "body": body})
+    if not args.budget_ms > 0:
+        print(f"mpca-allocator: --budget-ms {args.budget_ms}: must be > 0", file=sys.stderr)
+        return 2
+    listen = args.listen if args.listen is not None else ([] if args.mode == "client" else [DEFAULT_ENDPOINT])
+    settings = MPCASettings()
+    monitor = StepMonitor(vehicle, budget_s=args.budget_ms / 1e3, method=args.method, mpca_settings=settings)
+    if args.inject_delay_ms > 0:
+        monitor.primary = SlowedAllocator(monitor.primary, args.inject_delay_ms / 1e3)
+    try:
+        session = open_session(args.mode, listen=listen, connect=args.connect,
+                               retry_s=args.connect_timeout if args.mode == "client" else 0.0)
+    except Exception as err:   # zenoh raises its own error type for a busy port or a bad endpoint
+        print(f"mpca-allocator: cannot open the Zenoh session ({args.mode}, listen {listen}, "
+              f"connect {args.connect}): {err}", file=sys.stderr)
+        return 2
+    daemon = AllocatorDaemon(session, args.id, monitor, period_s=settings.dt_s,
+                             config_json=config_document(vehicle, args.id, args.method, args.budget_ms / 1e3,
+                                                         settings))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    daemon.start()
+    stop.wait()
+    daemon.stop()
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""The allocator daemon's Zenoh shell around :class:`~service.monitor.StepMonitor` (DESIGN.md §5-§7).
+
+Subscribes to ``mpca/<id>/demand`` and ``mpca/<id>/failure``; publishes ``mpca/<id>/surfaces`` (one per
+answered demand, and one per period while STALE) and ``mpca/<id>/status`` (5 Hz); declares the liveliness
+token ``mpca/<id>/alive/allocator`` and the queryable ``mpca/<id>/config`` (the vehicle and settings as
+JSON). Zenoh's callbacks only queue the bytes with their arrival time; one step thread parses, allocates and
+publishes, so the solvers never run on Zenoh's threads, and the collector runs only while that thread idles.
+Bad input of any kind is counted by cause and logged at most once per cause per second; the last good
+command stays in force.
+"""
+from __future__ import annotations
+
+import dataclasses
+import gc
+import json
+import logging
+import math
+import queue
+import threading
+import time
+
+from schemas import keys, wire
+
+from .monitor import STALE_PERIODS, RejectCause, StepMonitor
+
+log = logging.getLogger("mpca.allocator")
+
+STATUS_PERIOD_S = 0.2      # allocator status at 5 Hz (DESIGN.md §5)
+QUEUE_DEPTH = 64           # demand packets waiting; beyond this the oldest is dropped (and counted)
+GC_EVERY_STEPS = 50        # a young-generation collection while idle, every this many steps
+
+
+class RateLimitedLog:
+    """One log line per cause per second at most; the rest are counted and summarised."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 1.0, clock=time.monotonic):
+        self.logger, self.interval_s, self.clock = logger, interval_s, clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, cause: str, message: str) -> None:
+        now = self.clock()
+        if now - self._last.get(cause, -math.inf) >= self.interval_s:
+            extra = self._suppressed.pop(cause, 0)
+            self.logger.warning("%s%s", message, f" ({extra} more like it since the last report)" if extra else "")
+            self._last[cause] = now
+        else:
+            self._suppressed[cause] = self._suppressed.get(cause, 0) + 1
+
+
+class PacketServer:
+    """Bytes in, outcomes and bytes out: the daemon's per-packet logic without transport, so that the
+    in-process wire link of the simulator runs exactly what the daemon runs."""
+
+    def __init__(self, monitor: StepMonitor):
+        self.monitor, self.m = monitor, monitor.vehicle.m
+        self._log = RateLimitedLog(log)
+
+    def demand(self, data: bytes, arrival_s: float):
+        """Parse, check and allocate one demand packet; None when it is rejected (counted and logged)."""
+        try:
+            packet = wire.decode_demand(wire.parse_packet(data), self.m)
+        except wire.WireError as err:
+            cause = RejectCause(int(err.cause))
+            self.monitor.reject(cause, is_demand=True)
+            self._log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
+            return None
+        previous = self.monitor.last_sequence
+        outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
+                                    lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec)
+        if outcome is None:
+            self._log.warning("demand:SEQUENCE_BACKWARDS",
+                              f"demand rejected (SEQUENCE_BACKWARDS): sequence {packet.sequence} after {previous}")
+        return outcome
+
+    def failure(self, data: bytes) -> None:
+        """Parse and apply a failure packet (counted and logged when rejected)."""
+        try:
+            for message in wire.parse_packet(data):
+                _, failure = wire.decode_failure(message, self.m)
+                self.monitor.set_failure(failure)
+                log.warning("failure reported: surface %d (%s) %s", failure.surface,
+                            self.monitor.vehicle.surfaces[failure.surface].name, failure.kind.name)
+        except wire.WireError as err:
+            cause = RejectCause(int(err.cause))
+            self.monitor.reject(cause, is_demand=False)
+            self._log.warning(f"failure:{cause.name}", f"failure report rejected ({cause.name}): {err}")
+
+    @staticmethod
+    def commands_packet(outcome) -> bytes:
+        return wire.encode_commands(wire.CommandsReport(
+            time_usec=outcome.time_usec, run_id=outcome.run_id, sequence=outcome.sequence,
+            command_rad=tuple(outcome.command_rad), unallocated=tuple(outcome.unallocated),
+            saturation=tuple(int(x) for x in outcome.saturation), method=int(outcome.method),
+            status_flags=int(outcome.flags), iterations=min(outcome.iterations, 0xFFFF),
+            compute_time_us=int(outcome.compute_time_s * 1e6)))
+
+    def status_packet(self) -> bytes:
+        c, (p50, p99) = self.monitor.counters, self.monitor.compute_percentiles_us()
+        return wire.encode_status(wire.StatusReport(
+            time_usec=int(time.time() * 1e6), steps=c.steps, received=c.received, answered=c.answered,
+            rejected=c.rejected, rejected_by_cause=tuple(c.rejected_by_cause), deadline_misses=c.deadline_misses,
+            fallbacks=c.fallbacks, stale_holds=c.stale_holds, compute_p50_us=p50, compute_p99_us=p99,
+            failure_mask=self.monitor.failure_mask, method=int(self.monitor.primary_method)))
+
+
+class AllocatorDaemon:
+    """One vehicle's allocator service on an open Zenoh session."""
+
+    def __init__(self, session, vehicle_id: str, monitor: StepMonitor, period_s: float = 0.02,
+                 config_json: dict | None = None):
+        self.session, self.vehicle_id, self.monitor, self.period_s = session, vehicle_id, monitor, period_s
+        self.m = monitor.vehicle.m
+        self.config_json = config_json or {}
+        self.server = PacketServer(monitor)
+        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_DEPTH)
+        self._failures: queue.SimpleQueue = queue.SimpleQueue()
+        self._enqueue_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._declared: list = []
+        self.last_demand_s: float | None = None
+        self.dropped = 0
+
+    # -- Zenoh side (callbacks: queue and return) ---------------------------------------------------
+    def _on_demand(self, sample) -> None:
+        self._enqueue(("demand", sample.payload.to_bytes(), time.perf_counter()))
+
+    def _on_failure(self, sample) -> None:
+        """Failure reports have their own queue, never bounded and never dropped; the step thread applies
+        them before the next demand (a wake-up item is queued when there is room)."""
+        self._failures.put(sample.payload.to_bytes())
+        try:
+            self._queue.put_nowait(("wake", b"", 0.0))
+        except queue.Full:   # the step thread is busy and drains the failures before its next demand
+            pass
+
+    def _enqueue(self, item) -> None:
+        with self._enqueue_lock:   # Zenoh may call back from several threads
+            while True:
+                try:
+                    self._queue.put_nowait(item)
+                    return
+                except queue.Full:   # keep the newest: a stale demand is worth less than a fresh one
+                    try:
+                        dropped = self._queue.get_nowait()
+                    except queue.Empty:
+                        continue
+                    if dropped[0] == "demand":
+                        self.monitor.reject(RejectCause.OTHER, is_demand=True)
+                        self.dropped += 1
+                        self.server._log.warning("demand:DROPPED", f"demand queue full ({QUEUE_DEPTH}): the "
+                                                 "oldest demand was dropped, counted as rejected (OTHER)")
+
+    def _on_config_query(self, query) -> None:
+        query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))
+
+    def start(self) -> None:
+        self.monitor.warm_up()
+        s, vid = self.session, self.vehicle_id
+        self._surfaces = s.declare_publisher(keys.surfaces(vid))
+        self._status = s.declare_publisher(keys.status(vid))
+        self._declared += [
+            s.declare_subscriber(keys.demand(vid), self._on_demand),
+            s.declare_subscriber(keys.failure(vid), self._on_failure),
+            s.declare_queryable(keys.config(vid), self._on_config_query),
+            self._surfaces, self._status,
+        ]
+        for target in (self._step_loop, self._status_loop):
+            thread = threading.Thread(target=target, name=target.__name__, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        self._token = s.liveliness().declare_token(keys.alive_allocator(vid))   # last: ready to serve
+        log.info("serving vehicle %r: %s, budget %.1f ms", vid, self.monitor.primary_method.name,
+                 self.monitor.budget_s * 1e3)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        for entity in [getattr(self, "_token", None), *self._declared]:
+            if entity is not None:
+                try:
+                    entity.undeclare()
+                except Exception:   # the session may already be closed: nothing left to undeclare
+                    pass
+        c = self.monitor.counters
+        log.info("stopped: %d steps, %d received, %d answered, %d rejected, %d deadline misses, %d fallbacks",
+                 c.steps, c.received, c.answered, c.rejected, c.deadline_misses, c.fallbacks)
+
+    # -- the step thread ----------------------------------------------------------------------------
+    def _step_loop(self) -> None:
+        gc.disable()   # the step path allocates; collections happen only while idle
+        steps_since_gc = 0
+        stale_published_at = None
+        while not self._stop.is_set():
+            while not self._failures.empty():
+                self._handle_failure(self._failures.get())
+            try:
+                kind, data, arrival = self._queue.get(timeout=self.period_s)
+            except queue.Empty:
+                gc.collect(0)
+                steps_since_gc = 0
+                now = time.perf_counter()
+                if self.last_demand_s is not None and now - self.last_demand_s > STALE_PERIODS * self.period_s:
+                    if stale_published_at is None or now - stale_published_at >= self.period_s:
+                        if stale_published_at is None:
+                            log.warning("no demand for %d periods: holding the last command (STALE)", STALE_PERIODS)
+                        self._publish(self.monitor.stale(now))
+                        stale_published_at = now
+                continue
+            if kind == "demand":
+                while not self._failures.empty():   # a failure reported before this demand applies to it
+                    self._handle_failure(self._failures.get())
+                self.last_demand_s, stale_published_at = arrival, None
+                self._handle_demand(data, arrival)
+                steps_since_gc += 1
+            if steps_since_gc >= GC_EVERY_STEPS and self._queue.empty():
+                gc.collect(0)
+                steps_since_gc = 0
+        gc.enable()
+
+    def _handle_demand(self, data: bytes, arrival: float) -> None:
+        outcome = self.server.demand(data, arrival)
+        if outcome is not None:
+            self._publish(outcome)
+
+    def _handle_failure(self, data: bytes) -> None:
+        """Apply a failure report and publish a status at once: its failure mask confirms the reconfiguration
+        (a lockstep simulator waits for it, so failures and demands stay in order across the two topics)."""
+        self.server.failure(data)
+        self._status.put(self.server.status_packet())
+
+    def _publish(self, outcome) -> None:
+        self._surfaces.put(self.server.commands_packet(outcome))
+
+    # -- the status thread --------------------------------------------------------------------------
+    def _status_loop(self) -> None:
+        while not self._stop.wait(STATUS_PERIOD_S):
+            self._status.put(self.server.status_packet())
+
+
+def config_document(vehicle, vehicle_id: str, method: str, budget_s: float, settings) -> dict:
+    """What ``mpca/<id>/config`` answers: the loaded vehicle and settings, angles in degrees."""
+    return {
+        "id": vehicle_id, "method": method, "budget_ms": budget_s * 1e3, "vehicle": vehicle.name,
+        "surfaces": [{"name": s.name, "group": s.group, "min_deg": math.degrees(s.min_rad),
+                      "max_deg": math.degrees(s.max_rad), "rate_max_deg_s": math.degrees(s.rate_max_rad_s),
+                      "zeta": s.zeta, "omega_n_rad_s": s.omega_n_rad_s} for s in vehicle.surfaces],
+        "settings": json.loads(json.dumps(dataclasses.asdict(settings), default=str)),
+    }

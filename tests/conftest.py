@@ -1,0 +1,65 @@
+"""Shared fixtures: allocator daemons as real processes on loopback, stopped by their own pid."""
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class AllocatorProcess:
+    """``mpca-allocator`` in a subprocess; ``stop`` by its own pid (SIGTERM, then SIGKILL)."""
+
+    def __init__(self, *args: str):
+        self.args = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", *args]
+        self.proc = subprocess.Popen(self.args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait(10)
+
+    def stop(self) -> str:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+
+
+@pytest.fixture
+def allocator_processes():
+    """Start daemons with ``start(*args)``; all are stopped by pid at teardown."""
+    started: list[AllocatorProcess] = []
+
+    def start(*args: str) -> AllocatorProcess:
+        process = AllocatorProcess(*args)
+        started.append(process)
+        return process
+
+    yield start
+    for process in started:
+        process.stop()
+
+
+def wait_until(predicate, timeout_s: float = 10.0, interval_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it holds or the time runs out (for state that arrives over the network)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval_s)
+    return predicate()
