@@ -21,7 +21,7 @@ import time
 
 from schemas import keys, wire
 
-from .monitor import STALE_PERIODS, RejectCause, StepMonitor
+from .monitor import STALE_PERIODS, RejectCause, StatusFlags, StepMonitor
 
 log = logging.getLogger("mpca.allocator")
 
@@ -66,8 +66,13 @@ class PacketServer:
             self._log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
             return None
         previous = self.monitor.last_sequence
+        started = time.perf_counter()
         outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
                                     lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec)
+        if outcome is not None and outcome.flags & StatusFlags.DEADLINE_MISS:
+            self._log.warning("step:DEADLINE_MISS", f"deadline miss at sequence {outcome.sequence}: "
+                              f"{outcome.compute_time_s * 1e3:.1f} ms ({(started - arrival_s) * 1e3:.1f} ms queued), "
+                              f"answered by {outcome.method.name}")
         if outcome is None:
             self._log.warning("demand:SEQUENCE_BACKWARDS",
                               f"demand rejected (SEQUENCE_BACKWARDS): sequence {packet.sequence} after {previous}")

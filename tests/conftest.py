@@ -1,6 +1,7 @@
 """Shared fixtures: allocator daemons as real processes on loopback, stopped by their own pid."""
 from __future__ import annotations
 
+import service  # noqa: F401  (first: one BLAS thread in the test process too, as in the daemon)
 import socket
 import subprocess
 import sys
