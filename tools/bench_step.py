@@ -24,9 +24,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import service  # noqa: E402,F401  (first: one BLAS thread, as in the daemon)
+import numpy as np  # noqa: E402
 from step_sequences import generate_steps, replay  # noqa: E402
 
 from service.allocation.moic import MOIC  # noqa: E402
