@@ -9,7 +9,7 @@ import threading
 import time
 
 from .allocation.settings import MPCASettings
-from .daemon import AllocatorDaemon, config_document
+from .daemon import AllocatorDaemon, ZenohTransport, config_document
 from .monitor import StepMonitor
 from .vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
@@ -91,13 +91,12 @@ def main(argv=None) -> int:
         print(f"mpca-allocator: cannot open the Zenoh session ({args.mode}, listen {listen}, "
               f"connect {args.connect}): {err}", file=sys.stderr)
         return 2
-    daemon = AllocatorDaemon(session, args.id, monitor, period_s=settings.dt_s,
-                             config_json=config_document(vehicle, args.id, args.method, args.budget_ms / 1e3,
-                                                         settings))
+    daemon = AllocatorDaemon(monitor, period_s=settings.dt_s)
+    config = config_document(vehicle, args.id, args.method, args.budget_ms / 1e3, settings)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    daemon.start()
+    daemon.start([ZenohTransport(session, args.id, config)])
     stop.wait()
     daemon.stop()
     session.close()

@@ -110,38 +110,41 @@ class PacketServer:
 
 
 class AllocatorDaemon:
-    """One vehicle's allocator service on an open Zenoh session."""
+    """One vehicle's allocator service: one step thread behind any number of transports.
 
-    def __init__(self, session, vehicle_id: str, monitor: StepMonitor, period_s: float = 0.02,
-                 config_json: dict | None = None):
-        self.session, self.vehicle_id, self.monitor, self.period_s = session, vehicle_id, monitor, period_s
-        self.m = monitor.vehicle.m
-        self.config_json = config_json or {}
+    Transports (:class:`ZenohTransport`, ``service.mavlink_endpoint.MavlinkEndpoint``) hand demand packets
+    to :meth:`submit_demand` with a ``reply(outcome)`` callable, and anything that must touch the allocators
+    (a failure report) to :meth:`submit_call`; both only queue and return. The step thread runs the calls
+    first, then the demand, and replies on the transport the demand came from. Each transport also gets the
+    5 Hz status (``publish_status(packet)``) and the STALE holds (``publish_stale(outcome)``).
+    """
+
+    def __init__(self, monitor: StepMonitor, period_s: float = 0.02):
+        self.monitor, self.period_s = monitor, period_s
         self.server = PacketServer(monitor)
+        self.transports: list = []
         self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_DEPTH)
-        self._failures: queue.SimpleQueue = queue.SimpleQueue()
+        self._calls: queue.SimpleQueue = queue.SimpleQueue()   # never bounded, never dropped
         self._enqueue_lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._declared: list = []
         self.last_demand_s: float | None = None
         self.dropped = 0
 
-    # -- Zenoh side (callbacks: queue and return) ---------------------------------------------------
-    def _on_demand(self, sample) -> None:
-        self._enqueue(("demand", sample.payload.to_bytes(), time.perf_counter()))
+    # -- what transports call (from their own threads) ----------------------------------------------
+    def submit_demand(self, data: bytes, arrival_s: float, reply) -> None:
+        self._enqueue(("demand", data, arrival_s, reply))
 
-    def _on_failure(self, sample) -> None:
-        """Failure reports have their own queue, never bounded and never dropped; the step thread applies
-        them before the next demand (a wake-up item is queued when there is room)."""
-        self._failures.put(sample.payload.to_bytes())
+    def submit_call(self, call) -> None:
+        """Run ``call()`` on the step thread before the next demand (failure reports: they are never dropped)."""
+        self._calls.put(call)
         try:
-            self._queue.put_nowait(("wake", b"", 0.0))
-        except queue.Full:   # the step thread is busy and drains the failures before its next demand
+            self._queue.put_nowait(("wake", b"", 0.0, None))
+        except queue.Full:   # the step thread is busy and runs the calls before its next demand
             pass
 
     def _enqueue(self, item) -> None:
-        with self._enqueue_lock:   # Zenoh may call back from several threads
+        with self._enqueue_lock:   # transports call back from several threads
             while True:
                 try:
                     self._queue.put_nowait(item)
@@ -157,52 +160,43 @@ class AllocatorDaemon:
                         self.server._log.warning("demand:DROPPED", f"demand queue full ({QUEUE_DEPTH}): the "
                                                  "oldest demand was dropped, counted as rejected (OTHER)")
 
-    def _on_config_query(self, query) -> None:
-        query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))
-
-    def start(self) -> None:
+    # -- life cycle -----------------------------------------------------------------------------------
+    def start(self, transports) -> None:
+        """Warm up, start the threads, then the transports (each announces itself when ready)."""
         self.monitor.warm_up()
-        s, vid = self.session, self.vehicle_id
-        self._surfaces = s.declare_publisher(keys.surfaces(vid))
-        self._status = s.declare_publisher(keys.status(vid))
-        self._declared += [
-            s.declare_subscriber(keys.demand(vid), self._on_demand),
-            s.declare_subscriber(keys.failure(vid), self._on_failure),
-            s.declare_queryable(keys.config(vid), self._on_config_query),
-            self._surfaces, self._status,
-        ]
         for target in (self._step_loop, self._status_loop):
             thread = threading.Thread(target=target, name=target.__name__, daemon=True)
             thread.start()
             self._threads.append(thread)
-        self._token = s.liveliness().declare_token(keys.alive_allocator(vid))   # last: ready to serve
-        log.info("serving vehicle %r: %s, budget %.1f ms", vid, self.monitor.primary_method.name,
-                 self.monitor.budget_s * 1e3)
+        for transport in transports:
+            transport.start(self)
+            self.transports.append(transport)
+        log.info("serving: %s, budget %.1f ms, on %s", self.monitor.primary_method.name,
+                 self.monitor.budget_s * 1e3, ", ".join(t.describe() for t in self.transports))
 
     def stop(self) -> None:
+        for transport in self.transports:
+            transport.stop()
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
-        for entity in [getattr(self, "_token", None), *self._declared]:
-            if entity is not None:
-                try:
-                    entity.undeclare()
-                except Exception:   # the session may already be closed: nothing left to undeclare
-                    pass
         c = self.monitor.counters
         log.info("stopped: %d steps, %d received, %d answered, %d rejected, %d deadline misses, %d fallbacks",
                  c.steps, c.received, c.answered, c.rejected, c.deadline_misses, c.fallbacks)
 
     # -- the step thread ----------------------------------------------------------------------------
+    def _run_calls(self) -> None:
+        while not self._calls.empty():
+            self._calls.get()()
+
     def _step_loop(self) -> None:
         gc.disable()   # the step path allocates; collections happen only while idle
         steps_since_gc = 0
         stale_published_at = None
         while not self._stop.is_set():
-            while not self._failures.empty():
-                self._handle_failure(self._failures.get())
+            self._run_calls()
             try:
-                kind, data, arrival = self._queue.get(timeout=self.period_s)
+                kind, data, arrival, reply = self._queue.get(timeout=self.period_s)
             except queue.Empty:
                 gc.collect(0)
                 steps_since_gc = 0
@@ -211,38 +205,85 @@ class AllocatorDaemon:
                     if stale_published_at is None or now - stale_published_at >= self.period_s:
                         if stale_published_at is None:
                             log.warning("no demand for %d periods: holding the last command (STALE)", STALE_PERIODS)
-                        self._publish(self.monitor.stale(now))
+                        outcome = self.monitor.stale(now)
+                        for transport in self.transports:
+                            transport.publish_stale(outcome)
                         stale_published_at = now
                 continue
             if kind == "demand":
-                while not self._failures.empty():   # a failure reported before this demand applies to it
-                    self._handle_failure(self._failures.get())
+                self._run_calls()   # a failure reported before this demand applies to it
                 self.last_demand_s, stale_published_at = arrival, None
-                self._handle_demand(data, arrival)
+                outcome = self.server.demand(data, arrival)
+                if outcome is not None:
+                    reply(outcome)
                 steps_since_gc += 1
             if steps_since_gc >= GC_EVERY_STEPS and self._queue.empty():
                 gc.collect(0)
                 steps_since_gc = 0
         gc.enable()
 
-    def _handle_demand(self, data: bytes, arrival: float) -> None:
-        outcome = self.server.demand(data, arrival)
-        if outcome is not None:
-            self._publish(outcome)
-
-    def _handle_failure(self, data: bytes) -> None:
-        """Apply a failure report and publish a status at once: its failure mask confirms the reconfiguration
-        (a lockstep simulator waits for it, so failures and demands stay in order across the two topics)."""
-        self.server.failure(data)
-        self._status.put(self.server.status_packet())
-
-    def _publish(self, outcome) -> None:
-        self._surfaces.put(self.server.commands_packet(outcome))
-
-    # -- the status thread --------------------------------------------------------------------------
     def _status_loop(self) -> None:
         while not self._stop.wait(STATUS_PERIOD_S):
-            self._status.put(self.server.status_packet())
+            packet = self.server.status_packet()
+            for transport in self.transports:
+                transport.publish_status(packet)
+
+
+class ZenohTransport:
+    """The daemon on Zenoh: ``mpca/<id>/{demand,failure}`` in, ``mpca/<id>/{surfaces,status}`` out, the
+    liveliness token ``mpca/<id>/alive/allocator`` (declared last: ready to serve) and ``mpca/<id>/config``."""
+
+    def __init__(self, session, vehicle_id: str, config_json: dict | None = None):
+        self.session, self.vehicle_id = session, keys.validate_vehicle_id(vehicle_id)
+        self.config_json = config_json or {}
+        self._declared: list = []
+
+    def describe(self) -> str:
+        return f"Zenoh mpca/{self.vehicle_id}/*"
+
+    def start(self, daemon: AllocatorDaemon) -> None:
+        self.daemon, s, vid = daemon, self.session, self.vehicle_id
+        self._surfaces = s.declare_publisher(keys.surfaces(vid))
+        self._status = s.declare_publisher(keys.status(vid))
+        self._declared += [
+            s.declare_subscriber(keys.demand(vid), self._on_demand),
+            s.declare_subscriber(keys.failure(vid), self._on_failure),
+            s.declare_queryable(keys.config(vid), self._on_config_query),
+            self._surfaces, self._status,
+        ]
+        self._declared.append(s.liveliness().declare_token(keys.alive_allocator(vid)))
+
+    def stop(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:   # the session may already be closed: nothing left to undeclare
+                pass
+
+    def _on_demand(self, sample) -> None:
+        self.daemon.submit_demand(sample.payload.to_bytes(), time.perf_counter(), self.publish_commands)
+
+    def _on_failure(self, sample) -> None:
+        data = sample.payload.to_bytes()
+
+        def apply() -> None:
+            """Apply, then publish a status at once: its failure mask confirms the reconfiguration (a lockstep
+            simulator waits for it, so failures and demands stay in order across the two topics)."""
+            self.daemon.server.failure(data)
+            self.publish_status(self.daemon.server.status_packet())
+
+        self.daemon.submit_call(apply)
+
+    def _on_config_query(self, query) -> None:
+        query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))
+
+    def publish_commands(self, outcome) -> None:
+        self._surfaces.put(self.daemon.server.commands_packet(outcome))
+
+    publish_stale = publish_commands
+
+    def publish_status(self, packet: bytes) -> None:
+        self._status.put(packet)
 
 
 def config_document(vehicle, vehicle_id: str, method: str, budget_s: float, settings) -> dict:
