@@ -10,6 +10,7 @@ import time
 
 from .allocation.settings import MPCASettings
 from .daemon import AllocatorDaemon, ZenohTransport, config_document
+from .mavlink_endpoint import MavlinkEndpoint, load_key
 from .monitor import StepMonitor
 from .vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
@@ -52,6 +53,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--actuators", metavar="ZETA,W,T,B", default=None,
                    help="override the vehicle file's actuators: damping ζ for all, natural frequencies in rad/s "
                         "for wing, tail and body surfaces (the paper's tables), e.g. 0.7,12,8,5")
+    p.add_argument("--mavlink", metavar="udpin:HOST:PORT", default=None,
+                   help="also serve MAVLink 2 on UDP, e.g. udpin:127.0.0.1:14560 (default: off)")
+    p.add_argument("--mavlink-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key (64 hex digits, or a passphrase): failure commands must be signed")
+    p.add_argument("--no-zenoh", action="store_true", help="serve MAVLink only (needs --mavlink)")
     p.add_argument("--inject-delay-ms", type=float, default=0.0,
                    help="testing: make the primary this many ms slower per step (default: 0)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -79,27 +85,46 @@ def main(argv=None) -> int:
     if not args.budget_ms > 0:
         print(f"mpca-allocator: --budget-ms {args.budget_ms}: must be > 0", file=sys.stderr)
         return 2
+    if args.no_zenoh and args.mavlink is None:
+        print("mpca-allocator: --no-zenoh leaves nothing to serve: give --mavlink udpin:HOST:PORT", file=sys.stderr)
+        return 2
+    transports = []
+    if args.mavlink is not None:
+        try:
+            key = None if args.mavlink_key is None else load_key(args.mavlink_key)
+            transports.append(MavlinkEndpoint(args.mavlink, vehicle, key))
+        except (ValueError, OSError) as err:
+            print(f"mpca-allocator: {err}", file=sys.stderr)
+            return 2
     listen = args.listen if args.listen is not None else ([] if args.mode == "client" else [DEFAULT_ENDPOINT])
     settings = MPCASettings()
     monitor = StepMonitor(vehicle, budget_s=args.budget_ms / 1e3, method=args.method, mpca_settings=settings)
     if args.inject_delay_ms > 0:
         monitor.primary = SlowedAllocator(monitor.primary, args.inject_delay_ms / 1e3)
-    try:
-        session = open_session(args.mode, listen=listen, connect=args.connect,
-                               retry_s=args.connect_timeout if args.mode == "client" else 0.0)
-    except Exception as err:   # zenoh raises its own error type for a busy port or a bad endpoint
-        print(f"mpca-allocator: cannot open the Zenoh session ({args.mode}, listen {listen}, "
-              f"connect {args.connect}): {err}", file=sys.stderr)
-        return 2
+    session = None
+    if not args.no_zenoh:
+        try:
+            session = open_session(args.mode, listen=listen, connect=args.connect,
+                                   retry_s=args.connect_timeout if args.mode == "client" else 0.0)
+        except Exception as err:   # zenoh raises its own error type for a busy port or a bad endpoint
+            print(f"mpca-allocator: cannot open the Zenoh session ({args.mode}, listen {listen}, "
+                  f"connect {args.connect}): {err}", file=sys.stderr)
+            return 2
+        config = config_document(vehicle, args.id, args.method, args.budget_ms / 1e3, settings)
+        transports.insert(0, ZenohTransport(session, args.id, config))
     daemon = AllocatorDaemon(monitor, period_s=settings.dt_s)
-    config = config_document(vehicle, args.id, args.method, args.budget_ms / 1e3, settings)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    daemon.start([ZenohTransport(session, args.id, config)])
+    try:
+        daemon.start(transports)
+    except OSError as err:   # the UDP port is taken, say
+        print(f"mpca-allocator: cannot start: {err}", file=sys.stderr)
+        return 2
     stop.wait()
     daemon.stop()
-    session.close()
+    if session is not None:
+        session.close()
     return 0
 
 
