@@ -20,11 +20,16 @@ import numpy as np
 
 from .allocation.moic import MOIC
 from .allocation.mpca import MPCA
-from .allocation.settings import MOICSettings, MPCASettings, settings_from_mapping
+from .allocation.pinv import PseudoInverse
+from .allocation.settings import MOICSettings, MPCASettings, PinvSettings, WLSSettings, settings_from_mapping
+from .allocation.wls import WLS
 from .allocation.types import AllocationResult, Demand, Failure
 from .vehicle import DEFAULT_VEHICLE, Vehicle, load_vehicle
 
-METHODS = {"mpca": (MPCA, MPCASettings), "moic": (MOIC, MOICSettings)}
+# name -> (allocator, its settings type). MPCA is the paper's; MOIC its static baseline (eq. 5); pinv and wls
+# the static peers (PX4's weighted pseudo-inverse with redistribution, Härkegård's active-set WLS).
+METHODS = {"mpca": (MPCA, MPCASettings), "moic": (MOIC, MOICSettings), "pinv": (PseudoInverse, PinvSettings),
+           "wls": (WLS, WLSSettings)}
 MAX_PREVIEW_STEPS = 10  # the demand message carries up to N = 10 preview steps (DESIGN.md §5)
 
 
@@ -53,7 +58,7 @@ def _checked_array(value, shape: tuple, name: str, allow_fewer_rows: bool = Fals
 
 
 class Allocator:
-    """One vehicle's allocator: MPCA (default) or MOIC, behind one ``step``."""
+    """One vehicle's allocator: MPCA (default), MOIC or a static peer (pinv, wls), behind one ``step``."""
 
     def __init__(self, vehicle: Vehicle, method: str = "mpca", settings=None):
         if method not in METHODS:

@@ -8,7 +8,7 @@ import sys
 import threading
 import time
 
-from .allocation.settings import MPCASettings
+from .allocation.settings import MPCASettings, TrackingSolver
 from .daemon import AllocatorDaemon, ZenohTransport, config_document
 from .mavlink_endpoint import MavlinkEndpoint, load_key
 from .monitor import StepMonitor
@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="client mode: keep trying to reach the router this long (default: %(default)s)")
     p.add_argument("--method", choices=("mpca", "moic"), default="mpca",
                    help="primary allocator; MOIC is always the fallback (default: %(default)s)")
+    p.add_argument("--solver", choices=[s.value for s in TrackingSolver], default="osqp",
+                   help="back end of MPCA's tracking QP: osqp (ADMM) or lcp (Lemke's method on the LCP of paper "
+                        "eq. 21-22); the target QP always runs on OSQP (default: %(default)s)")
     p.add_argument("--budget-ms", type=float, default=20.0,
                    help="step budget from a demand's arrival to its command, ms (default: %(default)s)")
     p.add_argument("--actuators", metavar="ZETA,W,T,B", default=None,
@@ -97,7 +100,7 @@ def main(argv=None) -> int:
             print(f"mpca-allocator: {err}", file=sys.stderr)
             return 2
     listen = args.listen if args.listen is not None else ([] if args.mode == "client" else [DEFAULT_ENDPOINT])
-    settings = MPCASettings()
+    settings = MPCASettings(tracking_solver=args.solver)
     monitor = StepMonitor(vehicle, budget_s=args.budget_ms / 1e3, method=args.method, mpca_settings=settings)
     if args.inject_delay_ms > 0:
         monitor.primary = SlowedAllocator(monitor.primary, args.inject_delay_ms / 1e3)

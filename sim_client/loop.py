@@ -39,7 +39,7 @@ from sim_client.controller import HORIZON, TS, FlightController, Gains, Predicto
 from sim_client.rigid_body import RigidBody
 from sim_client.scenarios import Scenario, scenario_vehicle
 
-__all__ = ["AllocatorLink", "Metrics", "RunResult", "run", "scenario_vehicle", "compute_metrics",
+__all__ = ["AllocatorLink", "StepObserver", "Metrics", "RunResult", "run", "scenario_vehicle", "compute_metrics",
            "initial_trim", "UNSTABLE_RATE_RAD_S"]
 
 UNSTABLE_RATE_RAD_S = 3.0
@@ -53,6 +53,21 @@ class AllocatorLink(Protocol):
 
     def set_failure(self, failure: Failure) -> None:
         """Hear of a surface failure (reconfigure from the next step on)."""
+
+
+class StepObserver(Protocol):
+    """Told of each failure and each recorded step as the run goes (live telemetry: ``sim_client.telemetry``).
+
+    Arguments are the loop's own arrays (SI, rad), valid only during the call: copy what you keep.
+    """
+
+    def failure(self, t_s: float, failure: Failure) -> None:
+        """A failure applied at ``t_s`` and reported to the allocator (lock position resolved)."""
+
+    def step(self, k: int, t_s: float, omega_cmd: np.ndarray, omega_m: np.ndarray, omega: np.ndarray,
+             y_des: np.ndarray, intercept: np.ndarray, control_accel: np.ndarray, command: np.ndarray,
+             deflection: np.ndarray, result: AllocationResult, call_time_s: float) -> None:
+        """Step k as recorded in ``RunResult`` (same values, same row), with the allocator's whole answer."""
 
 
 @dataclass(frozen=True)
@@ -152,7 +167,8 @@ def initial_trim(aero: TruthAero, act: TruthActuators, scale: np.ndarray, iterat
 def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None = None,
         vehicle: Vehicle | None = None, progress: Callable[[float, float], None] | None = None, *,
         ideal_actuators: bool = False, trim_initial: bool = True, predict_flow_angles: bool = False,
-        gains: Gains | None = None, actuator_substeps: int = 20, rk4_substeps: int = 2) -> RunResult:
+        gains: Gains | None = None, actuator_substeps: int = 20, rk4_substeps: int = 2,
+        observer: StepObserver | None = None) -> RunResult:
     """Run one scenario in closed loop with ``allocator`` and return metrics and recorded arrays.
 
     ``vehicle``: the base vehicle (default: the default vehicle file); the run uses
@@ -160,6 +176,7 @@ def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None =
     ``progress(t_s, duration_s)`` is called once per simulated second and at the end.
     ``ideal_actuators``: δ = δ_cmd at once (tests). ``predict_flow_angles``: see ``Predictor``.
     ``actuator_substeps`` must be a multiple of 2·``rk4_substeps`` (RK4 samples the actuator trajectory).
+    ``observer``: told of each failure and recorded step (``StepObserver``), e.g. live Rerun telemetry.
     """
     wall0 = time.perf_counter()
     veh = scenario_vehicle(scenario, vehicle)
@@ -202,6 +219,8 @@ def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None =
             scale = effectiveness_scale(failures, m)
             allocator.set_failure(failure)
             reported.append((t_now, failure))
+            if observer is not None:
+                observer.failure(t_now, failure)
 
     state = (0.0, 0.0, 0.0, aero.alpha0, 0.0)
     apply_due(0.0)
@@ -241,6 +260,9 @@ def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None =
         rec_prev[k] = preview
         rec_ct[k], rec_call[k] = result.compute_time_s, call
         methods.append(result.method)
+        if observer is not None:
+            observer.step(k, t_k, cmd_table[k], out.omega_m, omega, out.y_des, ident.intercept, ident.control_accel,
+                          command, x_meas[:m], result, call)
 
         traj = act.step(command, alpha)
         g_samples = aero.control_accel(traj[sample_idx], scale)

@@ -44,7 +44,7 @@ from sim_client.scenarios import Scenario, scenario_vehicle
 __all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
            "native_stdout_to_stderr", "deg", "finite_or_none"]
 
-IN_PROCESS_ALLOCATORS = ("mpca", "moic")  # Allocator methods run in-process; transports (zenoh, mavlink) come later
+IN_PROCESS_ALLOCATORS = ("mpca", "moic", "pinv", "wls")  # Allocator methods run in-process (service.allocator.METHODS)
 
 
 def deg(x: float) -> float:
@@ -183,21 +183,25 @@ class CaseReport:
 
 def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
              predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None,
-             link=None) -> CaseReport:
+             link=None, telemetry=None, settings=None) -> CaseReport:
     """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS),
     or with ``link`` (an allocator link built for the scenario's vehicle, e.g. over Zenoh) when given.
+    ``telemetry``: a ``sim_client.telemetry.Telemetry`` (any ``loop.StepObserver``) fed as the run goes; the
+    caller opens and closes it.
 
     ``duration_s`` None: the scenario's own duration. ``base_vehicle`` None: the default vehicle file.
+    ``settings``: the in-process allocator's settings (its settings dataclass or a mapping, as ``Allocator`` takes
+    them; e.g. ``MPCASettings(tracking_solver="lcp")``); None: the defaults.
     """
     if link is None and method not in IN_PROCESS_ALLOCATORS:
         raise ValueError(f"unknown allocator {method!r}; expected one of {IN_PROCESS_ALLOCATORS}")
     base = load_vehicle() if base_vehicle is None else base_vehicle
     vehicle = scenario_vehicle(scenario, base)
     with native_stdout_to_stderr():
-        link = RecordingLink(Allocator(vehicle, method) if link is None else link)
+        link = RecordingLink(Allocator(vehicle, method, settings) if link is None else link)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
-                 predict_flow_angles=predict_flow_angles)
+                 predict_flow_angles=predict_flow_angles, observer=telemetry)
     names = [s.name for s in vehicle.surfaces]
     solver, saturation = link.summary(names)
     return CaseReport(scenario=scenario, allocator=method, duration_s=duration,

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Per-step compute time of MPCA (OSQP), MPCA (cvxpy reference) and MOIC (HiGHS) on one step sequence.
+"""Per-step compute time of MPCA (OSQP), MPCA (LCP: Lemke's method for the tracking QP), MPCA (cvxpy reference),
+MOIC (HiGHS) and the static peers (weighted pseudo-inverse, active-set WLS) on one step sequence.
 
 The sequence is recorded from a closed-loop run of a paper scenario (default T2-6: right tail locked,
 ζ = 0.7, ωn = 12/8/5 rad/s), every demand with its effectiveness, preview and measured actuator state, and
@@ -9,9 +10,14 @@ replays the harsh offline-verification sequence instead (jumps, saturation, ever
 Timing is the allocator's step alone (perf_counter around ``step``), with the garbage collector off during
 the timed call and run between calls, as the daemon does. The cvxpy path rebuilds and re-solves its problems
 every step (Clarabel at 1e-10) and is timed on every ``--reference-every``-th step, its state synchronised
-from the OSQP path first so that both solve the same problems. Prints p50/p99/p99.9 and the ratios;
-``--json`` writes ``{"mpca_osqp": {"p50_ms", "p99_ms", "p999_ms", "max_ms", "steps", ...}, "mpca_cvxpy": {...},
-"moic": {...}, "ratios": {...}, "sequence": {...}}``.
+from the OSQP path first so that both solve the same problems. The LCP path is timed on every step, its state
+likewise handed over from an OSQP twin before each step, so that only the tracking back end differs: it reports
+Lemke's pivots and the largest command difference to the OSQP twin (production OSQP tolerance, so up to ~1e-4 rad;
+``tests/test_lcp.py`` shows the equality to 1e-6 rad against tight OSQP). ``--allocators`` picks the paths
+(default all). Prints p50/p99/p99.9 and the ratios; ``--json`` writes ``{"mpca_osqp": {"p50_ms", "p99_ms",
+"p999_ms", "max_ms", "steps", ...}, "mpca_lcp": {..., "max_pivots", "pivots_p50", "pivots_p99",
+"max_command_diff_vs_osqp_rad", "starts"}, "mpca_cvxpy": {...}, "moic": {...}, "pinv": {...}, "wls": {...},
+"ratios": {...}, "sequence": {...}}`` (only the paths run).
 """
 from __future__ import annotations
 
@@ -31,7 +37,12 @@ from step_sequences import generate_steps, replay  # noqa: E402
 
 from service.allocation.moic import MOIC  # noqa: E402
 from service.allocation.mpca import MPCA  # noqa: E402
+from service.allocation.pinv import PseudoInverse  # noqa: E402
+from service.allocation.settings import LcpSettings, LcpWarmStart, MPCASettings  # noqa: E402
+from service.allocation.wls import WLS  # noqa: E402
 from service.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
+
+PATHS = ("mpca_osqp", "mpca_lcp", "mpca_cvxpy", "moic", "pinv", "wls")
 
 
 class Recorder:
@@ -128,6 +139,33 @@ def reference_replay(vehicle, events, every: int):
     return np.array(times), np.array(iterations)
 
 
+def lcp_replay(vehicle, events, warm_start: LcpWarmStart):
+    """Time MPCA with the tracking QP on Lemke's method on every demand, its state handed over from an OSQP twin
+    before each step (so that only the tracking back end differs). Returns (times, MPCA iterations, pivots,
+    command differences to the twin in rad, Counter of the warm starts used)."""
+    from collections import Counter
+    settings = MPCASettings(tracking_solver="lcp", lcp=LcpSettings(warm_start=warm_start))
+
+    def pair():
+        return MPCA(vehicle), MPCA(vehicle, settings)
+
+    (twin, lcp), times, iterations, pivots, diffs, starts = pair(), [], [], [], [], Counter()
+    for kind, item in events:
+        if kind == "reset":
+            twin, lcp = pair()
+        elif kind == "failure":
+            twin.set_failure(item)
+            lcp.set_failure(item)
+        else:
+            lcp.state = copy.deepcopy(twin.state)
+            timed_step(lcp, item, times, iterations)
+            pivots.append(lcp.last_tracking.iterations if lcp.last_tracking is not None else 0)
+            starts[lcp.tracking_solver.last_start] += 1
+            command = lcp.state.last_command.copy()
+            diffs.append(float(np.max(np.abs(twin.step(item).command_rad - command))))
+    return np.array(times), np.array(iterations), np.array(pivots), np.array(diffs), starts
+
+
 def stats(times: np.ndarray, iterations: np.ndarray) -> dict:
     ms = times * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
@@ -148,8 +186,18 @@ def main(argv=None) -> int:
                         help="for --sequence generated: steps per segment, six segments (default: %(default)s)")
     parser.add_argument("--reference-every", type=int, default=10,
                         help="time the cvxpy path on every N-th step (default: %(default)s)")
+    parser.add_argument("--allocators", default=",".join(PATHS), metavar="NAME,NAME,...",
+                        help=f"paths to time, comma-separated, from {', '.join(PATHS)} (default: all)")
+    parser.add_argument("--lcp-warm-start", choices=[w.value for w in LcpWarmStart],
+                        default=LcpSettings().warm_start.value,
+                        help="Lemke's starting basis for mpca_lcp (default: %(default)s)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     args = parser.parse_args(argv)
+    paths = [p.strip() for p in args.allocators.split(",") if p.strip()]
+    unknown = [p for p in paths if p not in PATHS]
+    if unknown or not paths:
+        parser.error(f"--allocators: unknown {', '.join(unknown) or '(none given)'}; known: {', '.join(PATHS)}")
+    paths = [p for p in PATHS if p in paths]
 
     base = load_vehicle(args.vehicle)
     if args.sequence == "closed-loop":
@@ -160,27 +208,48 @@ def main(argv=None) -> int:
         sequence = {"kind": "generated", "steps_per_segment": args.steps_per_segment}
     sequence["steps"] = sum(1 for kind, _ in events if kind == "demand")
 
-    osqp_times, osqp_iters = timed_replay(lambda: MPCA(vehicle), events)
-    moic_times, moic_iters = timed_replay(lambda: MOIC(vehicle), events)
-    reference_times, reference_iters = reference_replay(vehicle, events, args.reference_every)
-
-    report = {"mpca_osqp": stats(osqp_times, osqp_iters), "mpca_cvxpy": stats(reference_times, reference_iters),
-              "moic": stats(moic_times, moic_iters), "sequence": sequence,
-              "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}}
-    report["ratios"] = {
-        "cvxpy_over_osqp_p50": report["mpca_cvxpy"]["p50_ms"] / report["mpca_osqp"]["p50_ms"],
-        "cvxpy_over_osqp_p99": report["mpca_cvxpy"]["p99_ms"] / report["mpca_osqp"]["p99_ms"],
-        "mpca_osqp_over_moic_p50": report["mpca_osqp"]["p50_ms"] / report["moic"]["p50_ms"]}
+    report = {}
+    makers = {"mpca_osqp": lambda: MPCA(vehicle), "moic": lambda: MOIC(vehicle),
+              "pinv": lambda: PseudoInverse(vehicle), "wls": lambda: WLS(vehicle)}
+    for name in paths:
+        if name in makers:
+            report[name] = stats(*timed_replay(makers[name], events))
+        elif name == "mpca_cvxpy":
+            report[name] = stats(*reference_replay(vehicle, events, args.reference_every))
+        else:
+            times, iterations, pivots, diffs, starts = lcp_replay(vehicle, events, LcpWarmStart(args.lcp_warm_start))
+            report[name] = stats(times, iterations) | {
+                "max_pivots": int(pivots.max()), "pivots_p50": float(np.median(pivots)),
+                "pivots_p99": float(np.percentile(pivots, 99)), "pivots_mean": float(pivots.mean()),
+                "max_command_diff_vs_osqp_rad": float(diffs.max()), "warm_start": args.lcp_warm_start,
+                "starts": dict(sorted(starts.items()))}
+    report["sequence"] = sequence
+    report["machine"] = {"python": platform.python_version(),
+                         "processor": platform.processor() or platform.machine()}
+    ratios = {}
+    for a, b, key in (("mpca_cvxpy", "mpca_osqp", "cvxpy_over_osqp"), ("mpca_lcp", "mpca_osqp", "lcp_over_osqp"),
+                      ("mpca_osqp", "moic", "mpca_osqp_over_moic"), ("pinv", "moic", "pinv_over_moic"),
+                      ("wls", "moic", "wls_over_moic")):
+        if a in report and b in report:
+            ratios[f"{key}_p50"] = report[a]["p50_ms"] / report[b]["p50_ms"]
+            ratios[f"{key}_p99"] = report[a]["p99_ms"] / report[b]["p99_ms"]
+    report["ratios"] = ratios
 
     print(f"sequence: {sequence}")
-    print(f"{'path':<12} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8} {'p99.9 ms':>9} {'max ms':>8} {'iter p50':>9}")
-    for name in ("mpca_osqp", "mpca_cvxpy", "moic"):
+    print(f"{'path':<12} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8} {'p99.9 ms':>9} {'max ms':>8} {'iter p50':>9} "
+          f"{'iter max':>9}")
+    for name in paths:
         r = report[name]
         print(f"{name:<12} {r['steps']:>6} {r['p50_ms']:>8.3f} {r['p99_ms']:>8.3f} {r['p999_ms']:>9.3f} "
-              f"{r['max_ms']:>8.3f} {r['iterations_p50']:>9.0f}")
-    ratios = report["ratios"]
-    print(f"cvxpy / OSQP: {ratios['cvxpy_over_osqp_p50']:.0f}x at p50, {ratios['cvxpy_over_osqp_p99']:.0f}x at p99; "
-          f"MPCA (OSQP) / MOIC at p50: {ratios['mpca_osqp_over_moic_p50']:.2f}")
+              f"{r['max_ms']:>8.3f} {r['iterations_p50']:>9.0f} {r['iterations_max']:>9d}")
+    if "mpca_lcp" in report:
+        r = report["mpca_lcp"]
+        print(f"mpca_lcp: Lemke pivots p50 {r['pivots_p50']:g}, p99 {r['pivots_p99']:g}, max {r['max_pivots']} "
+              f"(mean {r['pivots_mean']:.2f}; warm start {r['warm_start']}: {r['starts']}); "
+              f"max |command − OSQP twin| {r['max_command_diff_vs_osqp_rad']:.2e} rad "
+              f"({np.degrees(r['max_command_diff_vs_osqp_rad']):.2e} deg)")
+    if ratios:
+        print("ratios: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
     return 0

@@ -1,10 +1,12 @@
 #!/usr/bin/env python3
-"""Reproduce the paper's Tables 1 and 2 (Luo et al., AIAA JGCD 2007): every case with MOIC and MPCA, in-process.
+"""Reproduce the paper's Tables 1 and 2 (Luo et al., AIAA JGCD 2007): every case with MOIC and MPCA, in-process,
+and beside them the static peers (weighted pseudo-inverse with redistribution, active-set WLS).
 
 ::
 
     python tools/reproduce_tables.py --json tables.json --md tables.md --plots plots/
     python tools/reproduce_tables.py --cases T1-3,T2-6 --duration 10 --jobs 2
+    python tools/reproduce_tables.py --cases T1-1,T2-6 --allocators mpca,moic,wls
 
 Each (case, allocator) run is one task of a ``ProcessPoolExecutor`` (``--jobs``, default 2: the dev machine has
 two cores). Runs are deterministic; only the timing fields change between runs.
@@ -12,14 +14,16 @@ two cores). Runs are deterministic; only the timing fields change between runs.
 Outputs:
 
 * ``--json``: ``{"config": {...}, "wall_s": ..., "cases": [{"id": "T1-1", "description": ..., "tail_failure": bool,
-  "moic": {...}, "mpca": {...}, "paper": {...}, "ratios": {...}, "targets": {...}}, ...], "targets": {...}}``.
-  ``moic``/``mpca`` are the metrics objects of ``sim_client.report`` (``mse``, ``max_err``, ``roll_max``,
+  "moic": {...}, "mpca": {...}, "pinv": {...}, "wls": {...}, "paper": {...}, "ratios": {...}, "targets": {...}},
+  ...], "targets": {...}}`` (``pinv``/``wls`` when run: ``--allocators``, default all four).
+  ``moic``/``mpca``/``pinv``/``wls`` are the metrics objects of ``sim_client.report`` (``mse``, ``max_err``, ``roll_max``,
   ``yaw_max``, ``unstable`` — rates in rad/s, MSE in (rad/s)² — plus ``wall_s``, ``steps``, compute times and the
   solver/saturation diagnostics); a run that raised has ``{"error": "..."}`` instead.
 * ``--md``: Markdown, one table per paper table: our pitch-rate MSE and max error for both allocators, the paper's,
   and the MOIC/MPCA ratios (ours and the paper's) side by side; a table of the other numbers (roll/yaw, compute
-  time, wall time, solver statuses, saturation); one target line per case and the DESIGN.md §9 verdicts. The same
-  Markdown is printed on stdout at the end.
+  time, wall time, solver statuses, saturation); the static peers' columns next to MPCA's and MOIC's (pitch-rate
+  MSE and max error, roll/yaw max error, compute time); one target line per case and the DESIGN.md §9 verdicts
+  (MPCA against MOIC, the paper's comparison). The same Markdown is printed on stdout at the end.
 * ``--plots DIR``: per case ``<id>_rates.png`` (pitch and roll rate error vs time, deg/s; MPCA thick, MOIC thin, as
   the paper's Figs. 5, 6, 8, 10, 12) and ``<id>_surfaces.png`` (the six deflections, deg; cf. Figs. 7, 9, 11, 13, 14).
 
@@ -50,7 +54,8 @@ from sim_client.report import finite_or_none, run_case
 from sim_client.scenarios import PAPER_RESULTS, SCENARIO_IDS, SCENARIOS
 
 PROG = "reproduce_tables"
-METHODS = ("mpca", "moic")  # MPCA first: the longer runs start first, which balances the pool
+METHODS = ("mpca", "moic", "pinv", "wls")  # MPCA first: the longer runs start first, which balances the pool
+PEERS = ("pinv", "wls")                    # static peers of MOIC: extra columns, no targets
 TAIL_RATIO_TARGET = 10.0
 
 
@@ -69,9 +74,9 @@ def run_task(case_id: str, method: str, duration_s: float | None, vehicle_path: 
 
 
 def run_all(cases: list[str], pool: ProcessPoolExecutor | None, duration_s, vehicle_path, predict_flow_angles: bool,
-            want_series: bool, log=sys.stderr) -> dict:
+            want_series: bool, log=sys.stderr, methods=METHODS) -> dict:
     """{(id, method): task result}, run on ``pool`` (None: in this process); progress lines on ``log``."""
-    tasks = [(c, m) for m in METHODS for c in cases]
+    tasks = [(c, m) for m in methods for c in cases]
     out: dict = {}
 
     def note(res: dict) -> None:
@@ -129,7 +134,7 @@ def judge(mpca: dict, moic: dict, tail: bool) -> dict:
     return t
 
 
-def build_cases(cases: list[str], results: dict, vehicle) -> list[dict]:
+def build_cases(cases: list[str], results: dict, vehicle, methods=METHODS) -> list[dict]:
     rows = []
     for cid in cases:
         mpca, moic = results[(cid, "mpca")]["metrics"], results[(cid, "moic")]["metrics"]
@@ -141,6 +146,9 @@ def build_cases(cases: list[str], results: dict, vehicle) -> list[dict]:
                "ratios": {"mse": finite_or_none(_ratio(moic["mse"], mpca["mse"])) if ok else None,
                           "max_err": finite_or_none(_ratio(moic["max_err"], mpca["max_err"])) if ok else None},
                "targets": judge(mpca, moic, tail)}
+        for peer in PEERS:
+            if peer in methods:
+                row[peer] = results[(cid, peer)]["metrics"]
         if paper is not None:
             row["paper"] = {"mpca_mse": paper.mpca_mse, "moic_mse": paper.moic_mse,
                             "mpca_max_err": paper.mpca_max_error, "moic_max_err": paper.moic_max_error,
@@ -258,7 +266,8 @@ def _source_text(src: dict | None) -> str:
 
 
 def markdown(rows: list[dict], config: dict, verdict: dict, vehicle) -> str:
-    L = ["# Paper Tables 1 and 2, reproduced (MOIC vs MPCA)", "",
+    L = ["# Paper Tables 1 and 2, reproduced (MOIC vs MPCA" + (", with the static peers)" if any(
+            p in r for r in rows for p in PEERS) else ")"), "",
          f"Vehicle `{config['vehicle']}`; {config['duration']}; predictor flow angles "
          f"{'propagated' if config['predict_flow_angles'] else 'held (paper)'}; {config['jobs']} parallel jobs; "
          f"whole run {config['wall_s']:.1f} s wall. Code: {_source_text(config.get('source'))}.", "",
@@ -306,6 +315,33 @@ def markdown(rows: list[dict], config: dict, verdict: dict, vehicle) -> str:
         steps = "—" if "error" in a or "error" in b else f"{a['steps']}/{b['steps']}"
         L.append(f"| {r['id']} | {c(a, 'roll_max')} | {c(b, 'roll_max')} | {c(a, 'yaw_max')} | {c(b, 'yaw_max')} "
                  f"| {ct(a)} | {ct(b)} | {w(a)} | {w(b)} | {steps} | {_diag(a)} | {_sat(a)} | {_sat(b)} |")
+    peers = [p for p in PEERS if any(p in r for r in rows)]
+    if peers:
+        names = ["mpca", "moic"] + peers
+        heads = [n.upper() for n in names]
+        L += ["", "## Static peers beside MOIC and MPCA", "",
+              "The same runs' pitch-rate MSE ((rad/s)²) and max error (rad/s), roll and yaw max error (rad/s) and "
+              "compute time p50/p99 (ms) for every allocator run: PINV = weighted pseudo-inverse with "
+              "redistribution (PX4-style), WLS = weighted least squares by the active-set method (Härkegård). "
+              "Static, like MOIC: they ignore the actuator dynamics.", "",
+              "| case | " + " | ".join(f"MSE {h}" for h in heads) + " | " + " | ".join(f"max {h}" for h in heads)
+              + " | " + " | ".join(f"roll max {h}" for h in heads) + " | " + " | ".join(f"yaw max {h}" for h in heads)
+              + " | " + " | ".join(f"compute {h}" for h in heads) + " |",
+              "|---|" + "---:|" * (5 * len(names))]
+        for r in rows:
+            mets = [r.get(n, {"error": "not run"}) for n in names]
+
+            def num(met, key):
+                return "error" if "error" in met else _g(met[key])
+
+            def comp(met):
+                return "error" if "error" in met else f"{met['compute_p50_ms']:.2f}/{met['compute_p99_ms']:.2f}"
+
+            L.append(f"| {r['id']} | " + " | ".join(_ours(m, "mse") for m in mets) + " | "
+                     + " | ".join(_ours(m, "max_err") for m in mets) + " | "
+                     + " | ".join(num(m, "roll_max") for m in mets) + " | "
+                     + " | ".join(num(m, "yaw_max") for m in mets) + " | "
+                     + " | ".join(comp(m) for m in mets) + " |")
     L += ["", "## Targets per case (DESIGN.md §9)", ""]
     for r in rows:
         t = r["targets"]
@@ -416,6 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"comma-separated subset of {', '.join(SCENARIO_IDS)} (default: all 14)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
                    help="simulated time per run in s (default: the scenario's, 50 s)")
+    p.add_argument("--allocators", metavar="NAME,NAME,...", default=",".join(METHODS),
+                   help=f"allocators to run, from {', '.join(METHODS)}; mpca and moic always (the paper's "
+                        "comparison and the targets): the others are extra columns (default: all)")
     p.add_argument("--jobs", type=int, default=2, metavar="N",
                    help="parallel worker processes (default: %(default)s; 1 = run in this process)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the results as JSON (rates rad/s)")
@@ -442,6 +481,13 @@ def main(argv: list[str] | None = None) -> int:
     if unknown or not cases:
         return usage(f"unknown case(s) {', '.join(unknown) or '(none given)'}; known: {', '.join(SCENARIO_IDS)}")
     cases = list(dict.fromkeys(cases))
+    chosen = [m.strip() for m in args.allocators.split(",") if m.strip()]
+    unknown = [m for m in chosen if m not in METHODS]
+    if unknown:
+        return usage(f"--allocators: unknown {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    if not {"mpca", "moic"} <= set(chosen):
+        return usage("--allocators must include mpca and moic (the tables compare them)")
+    methods = tuple(m for m in METHODS if m in chosen)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0.02):
         return usage(f"--duration {args.duration:g}: must be at least one 0.02 s step")
     if args.jobs < 1:
@@ -463,9 +509,9 @@ def main(argv: list[str] | None = None) -> int:
     pool = ProcessPoolExecutor(max_workers=args.jobs) if args.jobs > 1 else None
     try:
         results = run_all(cases, pool, args.duration, None if args.vehicle is None else str(args.vehicle),
-                          args.predict_flow_angles, args.plots is not None)
+                          args.predict_flow_angles, args.plots is not None, methods=methods)
         runs_wall = time.perf_counter() - t0
-        rows = build_cases(cases, results, vehicle)
+        rows = build_cases(cases, results, vehicle, methods)
         verdict = verdicts(rows)
         plot_files: list[Path] = []
         if args.plots is not None:
@@ -483,7 +529,8 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
 
     duration = "scenario durations (50 s)" if args.duration is None else f"{args.duration:g} s per run"
-    config = {"cases": cases, "duration": duration, "duration_s": args.duration, "jobs": args.jobs,
+    config = {"cases": cases, "allocators": list(methods), "duration": duration, "duration_s": args.duration,
+              "jobs": args.jobs,
               "vehicle": vehicle.name if args.vehicle is None else str(args.vehicle),
               "predict_flow_angles": args.predict_flow_angles, "wall_s": wall, "runs_wall_s": runs_wall,
               "cpu_count": os.cpu_count(), "source": source_state()}
@@ -499,7 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     if written or plot_files:
         print(f"wrote {', '.join(map(str, written))}" + (f"{'; ' if written else ''}{len(plot_files)} plots in "
                                                           f"{args.plots}" if plot_files else ""))
-    print(f"wall: {wall:.1f} s in all ({runs_wall:.1f} s running the {2 * len(cases)} runs with {args.jobs} jobs)")
+    print(f"wall: {wall:.1f} s in all ({runs_wall:.1f} s running the {len(methods) * len(cases)} runs with "
+          f"{args.jobs} jobs)")
     a, b = verdict["mpca_below_moic_and_bounded"], verdict["tail_moic_10x_or_unstable"]
     for name, v in (("MPCA below MOIC (MSE, max error) and bounded", a),
                     (f"tail failures: MOIC >= {TAIL_RATIO_TARGET:g}x MPCA MSE or unstable", b)):

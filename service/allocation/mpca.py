@@ -8,7 +8,9 @@ Each step runs a fixed pipeline:
 4. tracking MPC of that target from x_k (``tracking.py``, eq. 17-20); command u_k = ū_0 + u^r_0;
 5. carry x^r_1 as the next step's x^r_0 (eq. 10) and predict x_{k+1} for the next step's estimate.
 
-Both QPs are built once and updated; each has its own back end (OSQP by default, or the cvxpy reference).
+Both QPs are built once and updated; each has its own back end (OSQP by default, or the cvxpy reference). The
+tracking QP may instead go to Lemke's method on its LCP form (paper §III.E, ``lcp.py``):
+``MPCASettings.tracking_solver = "lcp"``; the target QP stays on OSQP.
 """
 from __future__ import annotations
 
@@ -20,8 +22,9 @@ from .actuator import ActuatorModel
 from .effectiveness import FailureSet, apply_failures, axis_scale, validate_failure
 from .horizon import preview_horizon
 from .limits import saturation_flags
+from .lcp import LcpSolver
 from .qp import OsqpSolver
-from .settings import MPCASettings
+from .settings import MPCASettings, TrackingSolver
 from .target import TargetProblem
 from .tracking import TrackingProblem
 from .types import AllocationResult, Demand, Failure, FailureKind, SolveStatus
@@ -41,7 +44,9 @@ class MPCAState:
 
 
 class MPCA:
-    """Two-stage MPC allocator. ``solver_factory()`` makes one back end per QP (default :class:`OsqpSolver`)."""
+    """Two-stage MPC allocator. ``solver_factory()`` makes one back end per QP; without it the target QP gets an
+    :class:`OsqpSolver` and the tracking QP the back end ``settings.tracking_solver`` names (OSQP, or
+    :class:`LcpSolver`: Lemke's method on eq. 21-22, condensed by eliminating the x̄ block)."""
 
     method = "mpca"
 
@@ -52,6 +57,11 @@ class MPCA:
         self.target = TargetProblem(self.model, settings.horizon, settings.target)
         self.tracking = TrackingProblem(self.model, settings.horizon, settings.tracking)
         self._make_solver = solver_factory if solver_factory is not None else (lambda: OsqpSolver(settings.osqp))
+        if solver_factory is None and settings.tracking_solver == TrackingSolver.LCP:
+            eliminated = np.arange(self.tracking.x0, self.tracking.ep0)   # x̄_1..x̄_N: fixed by the model rows
+            self._make_tracking_solver = lambda: LcpSolver(eliminated, settings.lcp)
+        else:
+            self._make_tracking_solver = self._make_solver
         self._configured = None  # G, limits and what derives from them, as last written into the QPs
         self.reset()
 
@@ -59,7 +69,7 @@ class MPCA:
         """Start afresh (a new run): surfaces at rest at their preferred deflections unless told otherwise.
         The solvers are made anew too, so a reset allocator computes exactly what a new one would. Reported
         failures stay in force: they describe the vehicle, not the run (as in MOIC)."""
-        self.target_solver, self.tracking_solver = self._make_solver(), self._make_solver()
+        self.target_solver, self.tracking_solver = self._make_solver(), self._make_tracking_solver()
         self._configured = self._time_limit = None
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
@@ -72,7 +82,7 @@ class MPCA:
         """Set both solvers up now on the QPs as they stand, so that the next step pays no set-up cost
         (the deadline monitor does this when it warms up)."""
         for solver, problem in ((self.target_solver, self.target), (self.tracking_solver, self.tracking)):
-            if isinstance(solver, OsqpSolver) and not solver.is_set_up:
+            if isinstance(solver, (OsqpSolver, LcpSolver)) and not solver.is_set_up:
                 solver.setup(problem.qp)
 
     def set_time_limit(self, seconds: float | None) -> None:

@@ -48,6 +48,36 @@ class TrackingSettings:
     terminal_refresh_change: float = 0.02  # recompute Ψ (DARE) when ‖G − G_Ψ‖/‖G_Ψ‖ exceeds this
 
 
+class TrackingSolver(str, Enum):
+    """Back end of MPCA's tracking QP (eq. 17-20); the target QP always runs on OSQP."""
+
+    OSQP = "osqp"   # ADMM on the sparse QP (qp.OsqpSolver), warm-started from its last solution
+    LCP = "lcp"     # the condensed QP's KKT system as an LCP (eq. 21-22), Lemke's method (lcp.LcpSolver)
+
+
+class LcpWarmStart(str, Enum):
+    """Initial complementary basis of Lemke's method (lcp.py)."""
+
+    BEST = "best"                    # of the two below, the start with fewer negative basic values (two
+                                     # factorisations; measured: half the pivots of either alone)
+    UNCONSTRAINED = "unconstrained"  # the constraints active at the clipped unconstrained optimum (paper §III.E)
+    PREVIOUS = "previous"            # the last solve's final basis (unconstrained guess at the first solve)
+    NONE = "none"                    # cold: z = 0, every w basic (the textbook start)
+    # Whatever the choice but NONE, an unconstrained optimum that is feasible is the solution: no pivot.
+
+
+@dataclass(frozen=True)
+class LcpSettings:
+    """Lemke's method for the tracking LCP (paper §III.E, eq. 21-22; lcp.py). Tolerances are absolute, in the
+    LCP's own units (those of the QP: rad, rad/s and the cost's gradient)."""
+
+    max_pivots: int = 500                    # pivot cap: status MAX_ITER beyond it (the LCP has ~380 pairs)
+    warm_start: LcpWarmStart = LcpWarmStart.BEST
+    pivot_tolerance: float = 1e-11           # |direction| below this never blocks in the ratio test
+    tie_tolerance: float = 1e-9              # ratios within this (relative) are ties: lexicographic rule decides
+    feasibility_tolerance: float = 1e-9      # a basic value above −this counts as non-negative
+
+
 @dataclass(frozen=True)
 class MPCASettings:
     """MPCA: horizon, sample time and the two stages' settings."""
@@ -60,6 +90,40 @@ class MPCASettings:
     target: TargetSettings = field(default_factory=TargetSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     osqp: OsqpSettings = field(default_factory=OsqpSettings)
+    tracking_solver: TrackingSolver = TrackingSolver.OSQP  # "osqp" or "lcp" (Lemke, paper §III.E)
+    lcp: LcpSettings = field(default_factory=LcpSettings)  # used when tracking_solver is "lcp"
+
+    def __post_init__(self):
+        # accept the plain string too ("lcp"), as a CLI or a mapping gives it; refuse an unknown name
+        object.__setattr__(self, "tracking_solver", TrackingSolver(self.tracking_solver))
+
+
+@dataclass(frozen=True)
+class PinvSettings:
+    """Weighted pseudo-inverse, PX4-style (pinv.py): δ = δ_p + W_u⁻¹(W_v G W_u⁻¹)⁺W_v(y − Gδ_p), clipped to the
+    rate-limited box of paper §II; with redistribution, saturated surfaces are fixed at their limits and the
+    rest re-solved for what remains of the demand, up to ``redistribution_passes`` times."""
+
+    output_weights: tuple = (1.0, 1.0, 1.0)  # W_v = diag(·) on (Gδ − y), per rad/s²: matters only where the
+                                             # free surfaces cannot meet the demand (G_free without full row rank)
+    input_weights: tuple = ()                # W_u = diag(·) on (δ − δ_p), one per surface, per rad; () = I
+    redistribute: bool = True                # False: clip once (PX4's plain pseudo-inverse)
+    redistribution_passes: int = 5           # re-solves after the first, each fixing the surfaces that saturated
+                                             # (each fixes one more at least: m − 1 passes are always enough)
+
+
+@dataclass(frozen=True)
+class WLSSettings:
+    """Weighted least squares by the active-set method (Härkegård 2002; QCAT wls_alloc, Paparazzi wls_alloc.c):
+    ``min ‖W_v(Gδ − y)‖² + γ‖W_u(δ − δ_p)‖²`` over the rate-limited box (wls.py)."""
+
+    output_weights: tuple = (1.0, 1.0, 1.0)  # W_v = diag(·), per rad/s²
+    input_weights: tuple = ()                # W_u = diag(·), one per surface, per rad; () = I
+    gamma: float = 1e-4                      # γ: small, so the demand comes first and δ_p only resolves redundancy
+    max_iterations: int = 100                # active-set iterations per step (Paparazzi's imax); MAX_ITER beyond
+    warm_start: bool = True                  # start from the previous step's working set and solution
+    tolerance: float = 1e-10                 # a multiplier above −this is non-negative; a step this close to a
+                                             # bound reaches it
 
 
 def settings_from_mapping(cls, values: dict):
