@@ -18,12 +18,11 @@ from __future__ import annotations
 import numpy as np
 from scipy import sparse
 
-from .effectiveness import FailureSet, apply_failures, validate_failure
 from .highs import HighsSolver
-from .limits import saturation_flags
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import MOICSettings
-from .types import USABLE, AllocationResult, Demand, Failure, SolveStatus
+from .static import StaticAllocator, rate_limited_box  # noqa: F401  (rate_limited_box: public here too)
+from .types import USABLE, SolveStatus
 
 
 class MOICProblem:
@@ -70,52 +69,21 @@ class MOICProblem:
         return changed
 
 
-def rate_limited_box(previous: np.ndarray, lower: np.ndarray, upper: np.ndarray, rate_max: np.ndarray,
-                     dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """δ̄_min(k), δ̄_max(k) of paper §II; where the intersection is empty, the position limits alone."""
-    box_lower = np.maximum(lower, previous - rate_max * dt_s)
-    box_upper = np.minimum(upper, previous + rate_max * dt_s)
-    empty = box_lower > box_upper
-    return np.where(empty, lower, box_lower), np.where(empty, upper, box_upper)
-
-
-class MOIC:
+class MOIC(StaticAllocator):
     """Static allocator of eq. 5 (HiGHS by default; any LP back end with ``solve(qp, changed)``)."""
 
     method = "moic"
 
     def __init__(self, vehicle, settings: MOICSettings = MOICSettings(), dt_s: float = 0.02, solver=None):
-        self.vehicle = vehicle
-        self.dt_s = dt_s
+        super().__init__(vehicle, dt_s)
         self.problem = MOICProblem(vehicle.m, settings)
         self.solver = solver if solver is not None else HighsSolver(self.problem.dynamic_slots)
-        self.failures = FailureSet()
-        self.previous_command = vehicle.preferred_rad.copy()
         self.last_solution = None  # the LP solution of the last step, for diagnostics
 
-    def set_failure(self, failure: Failure) -> None:
-        validate_failure(failure, self.vehicle.m)
-        self.failures = self.failures.with_failure(failure)
-
-    def reset(self, command: np.ndarray | None = None) -> None:
-        """Forget the past: the next step's rate limits start from ``command`` (default: preferred)."""
-        self.previous_command = (self.vehicle.preferred_rad if command is None else np.asarray(command)).copy()
-
-    def step(self, demand: Demand) -> AllocationResult:
-        v = self.vehicle
-        position = demand.actuator_state[:v.m] if demand.actuator_state is not None else self.previous_command
-        g, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, self.failures, position)
-        box_lower, box_upper = rate_limited_box(self.previous_command, lower, upper, v.rate_max_rad_s, self.dt_s)
-        changed = self.problem.update(g, demand.y_des, box_lower, box_upper, np.clip(v.preferred_rad, lower, upper))
+    def _allocate(self, g, y, preferred, box_lower, box_upper):
+        """The eq. 5 LP in the box; no usable solution: the previous command (status FAILED)."""
+        changed = self.problem.update(g, y, box_lower, box_upper, preferred)
         solution = self.last_solution = self.solver.solve(self.problem.qp, changed)
         if solution.status in USABLE:
-            command = np.clip(solution.z[self.problem.delta], box_lower, box_upper)
-        else:
-            command = np.clip(self.previous_command, lower, upper)
-        rate_lower = np.where(box_lower > lower, box_lower, -np.inf)
-        rate_upper = np.where(box_upper < upper, box_upper, np.inf)
-        self.previous_command = command
-        return AllocationResult(command_rad=command, unallocated=demand.y_des - g @ command,
-                                saturation=saturation_flags(command, lower, upper, command, rate_lower, rate_upper),
-                                status=solution.status if solution.status in USABLE else SolveStatus.FAILED,
-                                iterations=solution.iterations, method=self.method)
+            return solution.z[self.problem.delta], solution.status, solution.iterations
+        return self.previous_command, SolveStatus.FAILED, solution.iterations

@@ -1,7 +1,7 @@
 """Weighted pseudo-inverse allocation, PX4-style, with clipping and redistribution: a static peer of MOIC.
 
 Per step, with δ_p the preferred deflections (as MOIC's) and the rate-limited box of paper §II
-(``moic.rate_limited_box``):
+(``static.rate_limited_box``):
 
 .. math::
 
@@ -29,11 +29,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .effectiveness import FailureSet, apply_failures, validate_failure
-from .limits import AT_LIMIT_RAD, saturation_flags
-from .moic import rate_limited_box
+from .limits import AT_LIMIT_RAD
+from .static import StaticAllocator
 from .settings import PinvSettings
-from .types import AllocationResult, Demand, Failure, SolveStatus
+from .types import SolveStatus
 
 
 def diagonal_weights(values, size: int, name: str) -> np.ndarray:
@@ -71,45 +70,6 @@ def redistributed_pinv(g: np.ndarray, y: np.ndarray, preferred: np.ndarray, lowe
             return delta, solves
         delta[worst] = upper[worst] if raw[worst] > upper[worst] else lower[worst]
         free[worst] = False
-
-
-class StaticAllocator:
-    """MOIC's interface for a static allocator: ``step(demand)``, ``set_failure``, ``reset(command=None)``.
-    Subclasses implement ``_allocate(g, y, preferred, box_lower, box_upper) -> (δ, status, iterations)``."""
-
-    method = "static"
-
-    def __init__(self, vehicle, dt_s: float = 0.02):
-        self.vehicle = vehicle
-        self.dt_s = dt_s
-        self.failures = FailureSet()
-        self.previous_command = vehicle.preferred_rad.copy()
-
-    def set_failure(self, failure: Failure) -> None:
-        validate_failure(failure, self.vehicle.m)
-        self.failures = self.failures.with_failure(failure)
-
-    def reset(self, command: np.ndarray | None = None) -> None:
-        """Forget the past: the next step's rate limits start from ``command`` (default: preferred)."""
-        self.previous_command = (self.vehicle.preferred_rad if command is None else np.asarray(command)).copy()
-
-    def step(self, demand: Demand) -> AllocationResult:
-        v = self.vehicle
-        position = demand.actuator_state[:v.m] if demand.actuator_state is not None else self.previous_command
-        g, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, self.failures, position)
-        box_lower, box_upper = rate_limited_box(self.previous_command, lower, upper, v.rate_max_rad_s, self.dt_s)
-        preferred = np.clip(v.preferred_rad, lower, upper)
-        command, status, iterations = self._allocate(g, demand.y_des, preferred, box_lower, box_upper)
-        command = np.clip(command, box_lower, box_upper)
-        rate_lower = np.where(box_lower > lower, box_lower, -np.inf)
-        rate_upper = np.where(box_upper < upper, box_upper, np.inf)
-        self.previous_command = command
-        return AllocationResult(command_rad=command, unallocated=demand.y_des - g @ command,
-                                saturation=saturation_flags(command, lower, upper, command, rate_lower, rate_upper),
-                                status=status, iterations=iterations, method=self.method)
-
-    def _allocate(self, g, y, preferred, box_lower, box_upper):
-        raise NotImplementedError
 
 
 class PseudoInverse(StaticAllocator):

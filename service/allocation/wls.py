@@ -1,7 +1,7 @@
 """Weighted least-squares allocation by the active-set method (Härkegård 2002; QCAT's wls_alloc, Paparazzi's
 wls_alloc.c): a static peer of MOIC.
 
-Per step, over the rate-limited box of paper §II (``moic.rate_limited_box``), with δ_p the preferred deflections
+Per step, over the rate-limited box of paper §II (``static.rate_limited_box``), with δ_p the preferred deflections
 (as MOIC's):
 
 .. math::
@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .pinv import StaticAllocator, diagonal_weights
+from .pinv import diagonal_weights
+from .static import StaticAllocator
 from .settings import WLSSettings
 from .types import SolveStatus
 
