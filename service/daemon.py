@@ -175,11 +175,12 @@ class AllocatorDaemon:
                  self.monitor.budget_s * 1e3, ", ".join(t.describe() for t in self.transports))
 
     def stop(self) -> None:
-        for transport in self.transports:
-            transport.stop()
+        """Stop the step and status threads first, then the transports (nothing publishes on a closed one)."""
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
+        for transport in self.transports:
+            transport.stop()
         c = self.monitor.counters
         log.info("stopped: %d steps, %d received, %d answered, %d rejected, %d deadline misses, %d fallbacks",
                  c.steps, c.received, c.answered, c.rejected, c.deadline_misses, c.fallbacks)

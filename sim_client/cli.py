@@ -10,13 +10,15 @@ The run is in-process: the allocator is ``Allocator(scenario_vehicle(scenario, b
 ``sim_client.loop.run``. The summary gives the pitch-rate MSE and max error, the roll and yaw max errors (rad/s,
 deg/s in brackets), whether the run went unstable (a body rate beyond ±3 rad/s), the allocator's compute time per
 step (p50/p99, ms), the solver statuses, surface saturation, the wall time and the number of steps. ``--json``
-writes the metrics object described in ``sim_client.report``.
+writes the metrics object described in ``sim_client.report``. ``--rerun MODE`` sends live telemetry to the Rerun
+viewer (``off``, ``save=FILE``, ``connect[=URL]``, ``serve[=PORT]``, ``spawn[=PORT]``; see ``sim_client.telemetry``);
+the summary then says where it went and what logging cost per step.
 
 Exit codes: 0 done (also for an unstable run: that is a result, not an error); 2 bad usage, an unknown scenario id,
 or a scenario or vehicle file that cannot be used (one line on stderr, no traceback); 130 interrupted.
 
-Only the in-process allocators exist for now; ``--allocator`` takes its choices from :data:`ALLOCATORS`, where the
-transport clients (zenoh, mavlink) will be added.
+``--allocator`` takes its choices from :data:`ALLOCATORS`: the in-process methods and the two transports to a
+running ``mpca-allocator`` (zenoh, mavlink).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ import argparse
 import json
 import math
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -31,6 +34,8 @@ from service.vehicle import DEFAULT_VEHICLE, VehicleFileError
 from service.zenoh_session import DEFAULT_ENDPOINT
 from sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
+from service.allocation.settings import MPCASettings, TrackingSolver
+from sim_client.telemetry import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
 
 PROG = "mpca-sim"
 
@@ -38,7 +43,10 @@ PROG = "mpca-sim"
 ALLOCATORS: dict[str, str] = {
     "mpca": "model-predictive dynamic allocation (paper §III), in-process",
     "moic": "static mixed-optimisation allocation (paper §II, eq. 5), in-process: the baseline",
+    "pinv": "weighted pseudo-inverse with redistribution (PX4-style), in-process: a static peer of MOIC",
+    "wls": "weighted least squares, active set (Härkegård; Paparazzi wls_alloc), in-process: a static peer",
     "zenoh": "the mpca-allocator daemon over Zenoh (--connect, --id, --clock)",
+    "mavlink": "the mpca-allocator daemon over MAVLink 2 on UDP (--mavlink, --clock)",
 }
 
 
@@ -78,6 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: wait for each command (deterministic, faster than real time); realtime: "
                         "50 Hz wall clock, a late command is counted and the last one held (default: %(default)s)")
+    z.add_argument("--mavlink", default="udpout:127.0.0.1:14560", metavar="udpout:HOST:PORT",
+                   help="--allocator mavlink: where the allocator listens (default: %(default)s)")
     z.add_argument("--wait-allocator", type=float, default=10.0, metavar="SECONDS",
                    help="how long to wait for the allocator's liveliness before giving up (default: %(default)s)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
@@ -90,9 +100,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--predict-flow-angles", action="store_true",
                    help="the demand predictor also propagates alpha and beta over the horizon (default: off, the "
                         "paper's theta held; see sim_client/controller.py)")
+    p.add_argument("--solver", choices=[s.value for s in TrackingSolver], default="osqp",
+                   help="--allocator mpca: back end of the tracking QP, osqp or lcp (Lemke, paper §III.E); over a "
+                        "transport it is the daemon's --solver (default: %(default)s)")
+    p.add_argument("--rerun", type=_rerun_mode, default=RerunMode("off"), metavar="MODE",
+                   help="live telemetry in the Rerun viewer: off (default); save=FILE.rrd (a recording to open "
+                        "with 'rerun FILE.rrd'); connect[=URL] (a running viewer, default "
+                        f"{DEFAULT_CONNECT_URL}); serve[=PORT] (a gRPC server on 127.0.0.1 only, default port "
+                        f"{DEFAULT_PORT}, kept up after the run until Ctrl-C); spawn[=PORT] (start the native viewer: "
+                        "needs its binary and a display). Entity paths and panels: sim_client/telemetry_scene.py")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (it is shown on stderr only when stderr is a terminal)")
     return p
+
+
+def _rerun_mode(text: str) -> RerunMode:
+    try:
+        return parse_rerun_mode(text)
+    except TelemetryError as err:
+        raise argparse.ArgumentTypeError(str(err).removeprefix("--rerun ")) from None
 
 
 class ProgressBar:
@@ -188,13 +214,28 @@ def _zenoh_link(args, base, scenario):
     return session, link
 
 
+def _mavlink_link(args, base, scenario):
+    """A MavlinkLink to the allocator at ``--mavlink``, which must answer within ``--wait-allocator``."""
+    from sim_client.loop import scenario_vehicle
+    from sim_client.mavlink_link import MavlinkLink
+    try:
+        link = MavlinkLink(scenario_vehicle(scenario, base), args.mavlink, clock=args.clock)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if not link.wait_for_allocator(args.wait_allocator):
+        link.close()
+        raise UsageError(f"no allocator answered at {args.mavlink} after {args.wait_allocator:g} s "
+                         f"(start one: mpca-allocator --mavlink udpin:...)")
+    return link
+
+
 def format_link(link) -> str:
     """The transport's part of the summary: demand-to-command latency and what went wrong."""
     import numpy as np
     s = link.stats
     lat = np.array(s.latencies_s) * 1e3 if s.latencies_s else np.zeros(1)
     p50, p99 = np.percentile(lat, [50, 99])
-    return (f"link        zenoh {link.clock}: demand->command p50 {p50:.3f} ms, p99 {p99:.3f} ms; "
+    return (f"link        {link.name} {link.clock}: demand->command p50 {p50:.3f} ms, p99 {p99:.3f} ms; "
             f"{s.late} late, {s.lost} lost, {s.held_allocator_away} held while the allocator was away; "
             f"allocator fallbacks {s.fallbacks}, deadline misses {s.deadline_misses}")
 
@@ -245,31 +286,53 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
+    if args.solver != "osqp" and args.allocator != "mpca":
+        print(f"{PROG}: error: --solver applies to --allocator mpca (for the daemon: mpca-allocator --solver)",
+              file=sys.stderr)
+        return 2
     session = link = None
-    if args.allocator == "zenoh":
-        try:
+    try:
+        if args.allocator == "zenoh":
             session, link = _zenoh_link(args, base, scenario)
-        except UsageError as err:
-            print(f"{PROG}: error: {err}", file=sys.stderr)
-            if session is not None:
-                session.close()
-            return 2
+        elif args.allocator == "mavlink":
+            link = _mavlink_link(args, base, scenario)
+    except UsageError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return 2
+    try:
+        telemetry = _open_telemetry(args, base, scenario)
+    except UsageError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        if link is not None:
+            link.close()
+        if session is not None:
+            session.close()
+        return 2
     bar = ProgressBar(sys.stderr) if (not args.no_progress and sys.stderr.isatty()) else None
     try:
+        settings = MPCASettings(tracking_solver=args.solver) if args.allocator == "mpca" else None
         rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar,
-                       link=link)
+                       link=link, telemetry=telemetry, settings=settings)
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()
+        if telemetry is not None:
+            _close_telemetry(telemetry, None)
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130
+    except Exception:
+        if telemetry is not None:   # what was logged stays readable (a file gets its footer)
+            _close_telemetry(telemetry, None)
+        raise
     finally:
         if bar is not None:
             bar.close()
     print(format_summary(rep))
+    telemetry_ok = telemetry is None or _close_telemetry(telemetry, rep.result)
     if link is not None:
         print(format_link(link))
         link.close()
+    if session is not None:
         session.close()
     if args.json is not None:
         try:
@@ -278,6 +341,47 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{PROG}: error: cannot write {args.json}: {err.strerror or err}", file=sys.stderr)
             return 2
         print(f"metrics     written to {args.json}")
+    if not telemetry_ok:
+        return 2
+    if telemetry is not None and args.rerun.kind == "serve":
+        return _keep_serving(telemetry)
+    return 0
+
+
+def _open_telemetry(args, base, scenario):
+    """The run's Rerun sink for ``--rerun`` (None when off); a mode that cannot be used is a UsageError."""
+    if not args.rerun.enabled:
+        return None
+    from sim_client.loop import scenario_vehicle
+    from sim_client.telemetry import Telemetry
+    try:
+        return Telemetry(args.rerun, scenario_vehicle(scenario, base), scenario_id=scenario.id,
+                         allocator=args.allocator)
+    except TelemetryError as err:
+        raise UsageError(str(err)) from None
+
+
+def _close_telemetry(telemetry, result) -> bool:
+    """Flush and close the sink; print its line of the summary (or the error). True when all was sent."""
+    try:
+        telemetry.close(result)
+    except TelemetryError as err:
+        print(f"{PROG}: error: {err}", file=sys.stderr)
+        return False
+    if result is not None:
+        print(f"rerun       {telemetry.summary()}")
+    return True
+
+
+def _keep_serving(telemetry) -> int:
+    """``--rerun serve``: the server holds the recording for viewers that connect late; stop on Ctrl-C."""
+    print(f"{PROG}: serving the recording until Ctrl-C", file=sys.stderr, flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        telemetry.shutdown()
     return 0
 
 

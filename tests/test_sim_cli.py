@@ -57,7 +57,7 @@ def test_cli_bad_files_are_one_line_and_exit_2(tmp_path, capsys, flag, content, 
 def test_cli_missing_file_and_bad_allocator(tmp_path, capsys):
     assert main(["--scenario-file", str(tmp_path / "none.toml")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
-    assert main(["--scenario", "T1-1", "--allocator", "mavlink"]) == 2  # not yet a choice
+    assert main(["--scenario", "T1-1", "--allocator", "bogus"]) == 2  # not a choice
     assert "invalid choice" in capsys.readouterr().err
 
 

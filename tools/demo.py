@@ -14,6 +14,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "schemas" / "scenarios" / "tail_lock_mid_flight.toml"
+RECORDING = ROOT / "out" / "demo.rrd"   # open it with: .venv/bin/rerun out/demo.rrd
 
 
 def free_port() -> int:
@@ -27,6 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--duration", type=float, default=None, help="seconds to fly (default: the whole 50 s)")
     args = parser.parse_args(argv)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
+    RECORDING.parent.mkdir(exist_ok=True)
     duration = [] if args.duration is None else ["--duration", str(args.duration)]
     daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "--listen", endpoint, "--id", "demo",
                                "--actuators", "0.7,12,8,5", "--log-level", "INFO"], cwd=ROOT)
@@ -34,7 +36,7 @@ def main(argv=None) -> int:
         print(f"== allocator daemon pid {daemon.pid} on {endpoint}; flying {SCENARIO.name} in real time", flush=True)
         sim = subprocess.run([sys.executable, "-m", "sim_client.cli", "--allocator", "zenoh", "--connect", endpoint,
                               "--id", "demo", "--clock", "realtime", "--scenario-file", str(SCENARIO),
-                              "--no-progress", *duration], cwd=ROOT)
+                              "--rerun", f"save={RECORDING}", "--no-progress", *duration], cwd=ROOT)
     finally:
         daemon.terminate()
         daemon.wait(10)
