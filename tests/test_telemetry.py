@@ -292,7 +292,7 @@ def test_serve_binds_loopback_only(tmp_path):
     vehicle = scenario_vehicle(get_scenario("T1-1"), load_base_vehicle(None))
     telemetry = Telemetry(RerunMode("serve", port=port), vehicle, allocator="mpca")
     try:
-        assert _listening(port) == {"0100007F"}   # 127.0.0.1, and nothing on 0.0.0.0 or ::
+        assert _listening(port) == {"0100007F"}   # 127.0.0.1 only, on no other address
         with pytest.raises(TelemetryError, match="in use"):
             Telemetry(RerunMode("serve", port=port), vehicle)
         telemetry.close()
