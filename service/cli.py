@@ -61,6 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing key (64 hex digits, or a passphrase): failure commands must be signed")
     p.add_argument("--no-zenoh", action="store_true", help="serve MAVLink only (needs --mavlink)")
+    p.add_argument("--rerun", metavar="MODE", default="off",
+                   help="log the allocator's side (target y^r vs the preview, iterations, compute time, method) to "
+                        "Rerun: connect[=URL] (a viewer; the simulator's --rerun connect joins the same recording) "
+                        "or save=FILE.rrd; off (default)")
     p.add_argument("--inject-delay-ms", type=float, default=0.0,
                    help="testing: make the primary this many ms slower per step (default: 0)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -115,7 +119,15 @@ def main(argv=None) -> int:
             return 2
         config = config_document(vehicle, args.id, args.method, args.budget_ms / 1e3, settings)
         transports.insert(0, ZenohTransport(session, args.id, config))
-    daemon = AllocatorDaemon(monitor, period_s=settings.dt_s)
+    telemetry = None
+    if args.rerun != "off":
+        try:
+            from .telemetry import DaemonTelemetry
+            telemetry = DaemonTelemetry(args.rerun)
+        except ValueError as err:
+            print(f"mpca-allocator: {err}", file=sys.stderr)
+            return 2
+    daemon = AllocatorDaemon(monitor, period_s=settings.dt_s, telemetry=telemetry)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -19,9 +19,11 @@ import queue
 import threading
 import time
 
+import numpy as np
+
 from schemas import keys, wire
 
-from .monitor import STALE_PERIODS, RejectCause, StatusFlags, StepMonitor
+from .monitor import STALE_PERIODS, Method, RejectCause, StatusFlags, StepMonitor
 
 log = logging.getLogger("mpca.allocator")
 
@@ -65,6 +67,7 @@ class PacketServer:
             self.monitor.reject(cause, is_demand=True)
             self._log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
             return None
+        self.last_packet = packet
         previous = self.monitor.last_sequence
         started = time.perf_counter()
         outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
@@ -119,8 +122,8 @@ class AllocatorDaemon:
     5 Hz status (``publish_status(packet)``) and the STALE holds (``publish_stale(outcome)``).
     """
 
-    def __init__(self, monitor: StepMonitor, period_s: float = 0.02):
-        self.monitor, self.period_s = monitor, period_s
+    def __init__(self, monitor: StepMonitor, period_s: float = 0.02, telemetry=None):
+        self.monitor, self.period_s, self.telemetry = monitor, period_s, telemetry
         self.server = PacketServer(monitor)
         self.transports: list = []
         self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_DEPTH)
@@ -181,6 +184,8 @@ class AllocatorDaemon:
             thread.join(timeout=2.0)
         for transport in self.transports:
             transport.stop()
+        if self.telemetry is not None:
+            self.telemetry.close()
         c = self.monitor.counters
         log.info("stopped: %d steps, %d received, %d answered, %d rejected, %d deadline misses, %d fallbacks",
                  c.steps, c.received, c.answered, c.rejected, c.deadline_misses, c.fallbacks)
@@ -217,11 +222,29 @@ class AllocatorDaemon:
                 outcome = self.server.demand(data, arrival)
                 if outcome is not None:
                     reply(outcome)
+                    if self.telemetry is not None:   # after the command is out
+                        self._log_step(outcome)
                 steps_since_gc += 1
             if steps_since_gc >= GC_EVERY_STEPS and self._queue.empty():
                 gc.collect(0)
                 steps_since_gc = 0
         gc.enable()
+
+    def _log_step(self, outcome) -> None:
+        """Hand the step's demand, preview and MPCA target (y^r one step ahead) to the Rerun telemetry."""
+        packet, primary = self.server.last_packet, self.monitor.primary
+        demand = packet.demand
+        preview_1 = demand.preview[0] if demand.preview is not None and len(demand.preview) else demand.y_des
+        target_1, iterations = np.full(3, np.nan), (outcome.iterations, 0)
+        target = getattr(primary, "last_target", None)
+        configured = getattr(primary, "_configured", None)
+        if target is not None and configured is not None and outcome.method == Method.MPCA:
+            _, x_ref = primary.target.unpack(target.z)
+            target_1 = configured["g"] @ x_ref[0][:self.monitor.vehicle.m]
+            tracking = primary.last_tracking
+            iterations = (target.iterations, tracking.iterations if tracking is not None else 0)
+        self.telemetry.step(outcome.run_id, outcome.time_usec, outcome.sequence, demand.y_des, preview_1, target_1,
+                            iterations, outcome.compute_time_s, outcome.method.name)
 
     def _status_loop(self) -> None:
         while not self._stop.wait(STATUS_PERIOD_S):

@@ -300,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         return 2
     try:
-        telemetry = _open_telemetry(args, base, scenario)
+        telemetry = _open_telemetry(args, base, scenario, link)
     except UsageError as err:
         print(f"{PROG}: error: {err}", file=sys.stderr)
         if link is not None:
@@ -348,15 +348,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _open_telemetry(args, base, scenario):
-    """The run's Rerun sink for ``--rerun`` (None when off); a mode that cannot be used is a UsageError."""
+def _open_telemetry(args, base, scenario, link=None):
+    """The run's Rerun sink for ``--rerun`` (None when off); a mode that cannot be used is a UsageError.
+    Over a transport the recording id is the run's, so the daemon's ``--rerun`` joins the same recording."""
     if not args.rerun.enabled:
         return None
+    from service.telemetry import recording_id
     from sim_client.loop import scenario_vehicle
     from sim_client.telemetry import Telemetry
     try:
         return Telemetry(args.rerun, scenario_vehicle(scenario, base), scenario_id=scenario.id,
-                         allocator=args.allocator)
+                         allocator=args.allocator, recording_id=None if link is None else recording_id(link.run_id))
     except TelemetryError as err:
         raise UsageError(str(err)) from None
 

@@ -220,7 +220,7 @@ class Telemetry:
 
     def __init__(self, mode: RerunMode, vehicle, *, scenario_id: str = "", allocator: str = "",
                  budget_s: float = TS, min_batch_steps: int = 10, max_batch_steps: int = 500,
-                 flush_interval_s: float = 0.2, ts: float = TS):
+                 flush_interval_s: float = 0.2, ts: float = TS, recording_id: str | None = None):
         import rerun as rr
         if not mode.enabled:
             raise TelemetryError("--rerun off: no telemetry to open")
@@ -246,7 +246,8 @@ class Telemetry:
         self._error: BaseException | None = None
 
         sink = self._open_sink(mode)   # checks first: raises before anything is started
-        self.rec = rr.RecordingStream(APPLICATION_ID)
+        # over a transport the id is the run's, as the daemon's --rerun uses it: one recording, both processes
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
         self.rec.set_sinks(sink, default_blueprint=blueprint(self.names))
         self.rec.send_recording_name(f"{scenario_id} {allocator}".strip() or "mpca-sim run")
         log_static(self.rec, self.names, float(vehicle.span_m))

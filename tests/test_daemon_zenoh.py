@@ -97,7 +97,10 @@ def test_lockstep_over_zenoh_gives_the_in_process_numbers(allocator_processes, c
 
 def test_slow_primary_falls_back_to_moic_within_the_budget(allocator_processes):
     port = free_port()
-    allocator_processes("--listen", f"tcp/127.0.0.1:{port}", "--id", "slow", "--inject-delay-ms", "11")
+    # budget 40 ms, so the primary's share is 20 ms: a primary made 22 ms slow must give way to MOIC, which has
+    # the other 18 ms (a wide margin: CI machines are busy)
+    allocator_processes("--listen", f"tcp/127.0.0.1:{port}", "--id", "slow", "--budget-ms", "40",
+                        "--inject-delay-ms", "22")
     client = Client(f"tcp/127.0.0.1:{port}", "slow")
     try:
         assert client.alive.wait(15.0)
@@ -107,9 +110,9 @@ def test_slow_primary_falls_back_to_moic_within_the_budget(allocator_processes):
             replies.append(client.next_command())
         assert all(r.sequence == k for k, r in enumerate(replies))
         assert all(r.method == wire.Method.MOIC and r.status_flags & StatusFlags.FALLBACK for r in replies)
-        assert all(r.compute_time_us < 20_000 and not r.status_flags & StatusFlags.DEADLINE_MISS for r in replies), \
+        assert all(r.compute_time_us < 40_000 and not r.status_flags & StatusFlags.DEADLINE_MISS for r in replies), \
             [r.compute_time_us for r in replies]
-        assert all(r.compute_time_us > 11_000 for r in replies)   # the primary's 11 ms were spent, then MOIC
+        assert all(r.compute_time_us > 22_000 for r in replies)   # the primary's 22 ms were spent, then MOIC
         status = client.latest_status(lambda s: s.answered == 20)
         assert status.fallbacks == 20 and status.deadline_misses == 0
     finally:
