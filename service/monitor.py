@@ -16,7 +16,7 @@ monitor itself stays testable; it does no I/O.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 

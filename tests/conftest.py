@@ -64,3 +64,26 @@ def wait_until(predicate, timeout_s: float = 10.0, interval_s: float = 0.01) -> 
             return True
         time.sleep(interval_s)
     return predicate()
+
+
+def clarabel_direct(qp, tolerance=1e-12):
+    """The QuadraticProgram handed to Clarabel's own API (no cvxpy), at tight tolerances: lb = ub rows as the
+    zero cone, finite bounds as Az ≤ ub and −Az ≤ −lb in the non-negative cone."""
+    import clarabel
+    import numpy as np
+    from scipy import sparse
+
+    a = qp.A.tocsr()
+    equal = qp.lb == qp.ub
+    upper, lower = (qp.ub < 1e20) & ~equal, (qp.lb > -1e20) & ~equal
+    matrix = sparse.vstack([a[equal], a[upper], -a[lower]]).tocsc()
+    b = np.concatenate([qp.ub[equal], qp.ub[upper], -qp.lb[lower]])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
+    settings.tol_ktratio = 1e-10
+    settings.max_iter = 500
+    cones = [clarabel.ZeroConeT(int(equal.sum())), clarabel.NonnegativeConeT(int(upper.sum() + lower.sum()))]
+    solution = clarabel.DefaultSolver(sparse.triu(qp.P).tocsc(), qp.q, matrix, b, cones, settings).solve()
+    assert str(solution.status) == "Solved", solution.status
+    return np.array(solution.x)

@@ -16,11 +16,9 @@ import math
 import sys
 from pathlib import Path
 
-import clarabel
 import cvxpy as cp
 import numpy as np
 import pytest
-from scipy import sparse
 
 from service.allocation.effectiveness import axis_scale
 from service.allocation.mpca import MPCA
@@ -33,6 +31,7 @@ from service.vehicle import load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from step_sequences import generate_steps, replay  # noqa: E402
+from tests.conftest import clarabel_direct
 
 VEHICLE = load_vehicle()
 G_NOMINAL = VEHICLE.effectiveness()
@@ -52,25 +51,6 @@ INDEPENDENT_ATOL = 2e-5       # builder vs the formulation written here (cvxpy, 
 
 def gap(a, b):
     return abs(a - b) / max(1.0, abs(b))
-
-
-def clarabel_direct(qp, tolerance=1e-12):
-    """The QuadraticProgram handed to Clarabel's own API (no cvxpy), at tight tolerances: lb = ub rows as the
-    zero cone, finite bounds as Az ≤ ub and −Az ≤ −lb in the non-negative cone."""
-    a = qp.A.tocsr()
-    equal = qp.lb == qp.ub
-    upper, lower = (qp.ub < 1e20) & ~equal, (qp.lb > -1e20) & ~equal
-    matrix = sparse.vstack([a[equal], a[upper], -a[lower]]).tocsc()
-    b = np.concatenate([qp.ub[equal], qp.ub[upper], -qp.lb[lower]])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
-    settings.tol_ktratio = 1e-10
-    settings.max_iter = 500
-    cones = [clarabel.ZeroConeT(int(equal.sum())), clarabel.NonnegativeConeT(int(upper.sum() + lower.sum()))]
-    solution = clarabel.DefaultSolver(sparse.triu(qp.P).tocsc(), qp.q, matrix, b, cones, settings).solve()
-    assert str(solution.status) == "Solved", solution.status
-    return np.array(solution.x)
 
 
 def random_instance(rng, reachable):

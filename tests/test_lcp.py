@@ -31,6 +31,7 @@ from service.vehicle import load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from step_sequences import generate_steps, replay  # noqa: E402
+from tests.conftest import clarabel_direct
 
 VEHICLE = load_vehicle()
 G_NOMINAL = VEHICLE.effectiveness()
@@ -108,25 +109,6 @@ def recorded_tracking_steps(steps_per_segment, seed):
 
     replay(VEHICLE, generate_steps(VEHICLE, steps_per_segment, seed), allocate)
     return [(out[i], out[i + 1]) for i in range(0, len(out), 2)]
-
-
-def clarabel_direct(qp, tolerance=1e-12):
-    """The QP handed to Clarabel's own API at tight tolerances (no cvxpy canonicalisation in between)."""
-    import clarabel
-    a = qp.A.tocsr()
-    equal = qp.lb == qp.ub
-    upper, lower = (qp.ub < INFINITY / 10) & ~equal, (qp.lb > -INFINITY / 10) & ~equal
-    matrix = sparse.vstack([a[equal], a[upper], -a[lower]]).tocsc()
-    b = np.concatenate([qp.ub[equal], qp.ub[upper], -qp.lb[lower]])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tolerance
-    settings.tol_ktratio = 1e-10
-    settings.max_iter = 500
-    cones = [clarabel.ZeroConeT(int(equal.sum())), clarabel.NonnegativeConeT(int(upper.sum() + lower.sum()))]
-    solution = clarabel.DefaultSolver(sparse.triu(qp.P).tocsc(), qp.q, matrix, b, cones, settings).solve()
-    assert str(solution.status) == "Solved", solution.status
-    return np.array(solution.x)
 
 
 def kkt_residual(qp, z, y):

@@ -113,7 +113,7 @@ class TrackingProblem:
         """Write what changes only with G (refreshed) or the limits: Q_i, the hard input and soft state limits,
         and Ψ when G moved by more than ``terminal_refresh_change`` since it was last computed or on
         ``refresh_terminal`` (a failure)."""
-        qp, N = self.qp, self.horizon
+        qp = self.qp
         self._q_block.write(qp.P, 2 * _state_weight(scale[:, None] * g, self.model, self.settings))
         if refresh_terminal or self._needs_new_terminal(g):
             self._psi_block.write(qp.P, 2 * terminal_weight(g, self.model, self.settings))
