@@ -10,7 +10,7 @@ One allocator serves one vehicle id; many run side by side under one router::
     mpca/<id>/alive/sim         liveliness token of the simulator
     mpca/<id>/config            queryable: loaded vehicle and settings as JSON
 
-Samples on the data keys carry whole MAVLink 2 frames (see :mod:`schemas.wire`).
+Samples on the data keys carry whole MAVLink 2 frames (see :mod:`mpca.schemas.wire`).
 """
 from __future__ import annotations
 

@@ -39,6 +39,12 @@
       <entry value="3" name="MPCA_METHOD_HOLD">
         <description>Last good command held.</description>
       </entry>
+      <entry value="4" name="MPCA_METHOD_PINV">
+        <description>Static allocation by weighted pseudo-inverse with redistribution.</description>
+      </entry>
+      <entry value="5" name="MPCA_METHOD_WLS">
+        <description>Static allocation by weighted least squares (active set).</description>
+      </entry>
     </enum>
     <enum name="MPCA_STATUS_FLAGS" bitmask="true">
       <description>Flags of one surface-commands message.</description>

@@ -29,21 +29,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum, IntEnum, IntFlag
+from enum import Enum, IntFlag
 from typing import Iterable, Sequence
 
 import numpy as np
 
-from service.allocation.types import Demand, Failure, FailureKind
-
 from . import mavlink_mpca as mav
+from .contract import (AXES, MAX_PREVIEW_STEPS, MAX_SURFACES, Demand, Failure, FailureKind, Method, RejectCause,
+                       StatusFlags)
 
 # pymavlink's MAV_IGNORE_CRC environment switch would let corrupt frames through: never on this wire.
 mav.MAVLINK_IGNORE_CRC = 0
-
-MAX_SURFACES = 8
-MAX_PREVIEW = 10
-AXES = 3
 
 SIM_SYSID = 1
 SIM_COMPID = mav.MAV_COMP_ID_USER1            # 25
@@ -51,48 +47,6 @@ ALLOCATOR_SYSID = 1
 ALLOCATOR_COMPID = mav.MAV_COMP_ID_AUTOPILOT1  # 1
 
 MAVLinkMessage = mav.MAVLink_message
-
-
-class RejectCause(IntEnum):
-    """Why an input is rejected; mirrors MPCA_REJECT_CAUSE (index of rejected_by_cause)."""
-
-    BAD_CRC = 0
-    UNKNOWN_ID = 1
-    NOT_FINITE = 2
-    BAD_DIMENSION = 3
-    SEQUENCE_BACKWARDS = 4
-    UNKNOWN_SURFACE = 5
-    INCOMPLETE = 6
-    OTHER = 7
-
-
-class Method(IntEnum):
-    """What produced a command; mirrors MPCA_METHOD."""
-
-    MPCA = 1
-    MOIC = 2
-    HOLD = 3
-
-    @classmethod
-    def from_name(cls, name: str) -> "Method":
-        """``"mpca"`` / ``"moic"`` / ``"hold"`` (AllocationResult.method) to the enum; ValueError otherwise."""
-        try:
-            return cls[name.upper()]
-        except KeyError:
-            raise ValueError(f"unknown method {name!r}; expected one of {[m.name.lower() for m in cls]}") from None
-
-
-class StatusFlags(IntFlag):
-    """Flags of a surface-commands message; mirrors MPCA_STATUS_FLAGS."""
-
-    NONE = 0
-    FALLBACK = 1
-    DEADLINE_MISS = 2
-    STALE = 4
-    SOLVER_INACCURATE = 8
-    SATURATED = 16
-    INPUT_REJECTED = 32
-    FAILURE_ACTIVE = 64
 
 
 class DemandFlags(IntFlag):
@@ -271,8 +225,8 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
     y32 = _f32(demand.y_des, (AXES,), "y_des")
     th32 = _f32(theta, (3,), "theta")
     preview = np.zeros((0, AXES)) if demand.preview is None else np.asarray(demand.preview, dtype=np.float64)
-    if preview.ndim != 2 or preview.shape[1] != AXES or preview.shape[0] > MAX_PREVIEW:
-        raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW}, got {preview.shape}")
+    if preview.ndim != 2 or preview.shape[1] != AXES or preview.shape[0] > MAX_PREVIEW_STEPS:
+        raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW_STEPS}, got {preview.shape}")
     p32 = _f32(preview, preview.shape, "preview")
     flags = (DemandFlags.NEW_RUN if new_run else DemandFlags.NONE) | (DemandFlags.LOCKSTEP if lockstep else 0)
     packer = _packer(SIM_SYSID, SIM_COMPID, seq)
@@ -284,7 +238,7 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
         frames.append(mav.MAVLink_mpca_actuator_state_message(t_us, run, seq, m, position, rate).pack(packer))
         flags |= DemandFlags.HAS_ACTUATOR_STATE
     frames.append(mav.MAVLink_mpca_demand_message(t_us, run, seq, int(flags), p32.shape[0], y32.tolist(),
-                                                  _padded(p32, MAX_PREVIEW, AXES)).pack(packer))
+                                                  _padded(p32, MAX_PREVIEW_STEPS, AXES)).pack(packer))
     return b"".join(frames)
 
 
@@ -336,8 +290,8 @@ def decode_demand(messages: Sequence[MAVLinkMessage], m: int) -> DemandPacket:
             raise WireError(RejectCause.BAD_DIMENSION,
                             f"{part.get_type()}.surface_count = {part.surface_count}, the vehicle has {m}")
     n = dem.preview_count
-    if n > MAX_PREVIEW:
-        raise WireError(RejectCause.BAD_DIMENSION, f"preview_count = {n} > {MAX_PREVIEW}")
+    if n > MAX_PREVIEW_STEPS:
+        raise WireError(RejectCause.BAD_DIMENSION, f"preview_count = {n} > {MAX_PREVIEW_STEPS}")
     _finite("theta", eff.theta)
     _finite("effectiveness", eff.effectiveness)
     _finite("y_des", dem.y_des)

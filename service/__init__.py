@@ -1,9 +1,3 @@
-"""The allocator: pure algorithms (``allocation``), the public API, the deadline monitor and the daemon."""
-import os
-
-# One BLAS thread. Our matrices are at most 60×60: a pool is no faster, and on a 2-core machine shared with the
-# simulator its spinning threads stalled a 3 ms step (a reconfiguration: pinv and the Riccati equation) to 30 ms
-# (measured in the daemon at a failure). Set before numpy loads; an explicit environment setting wins.
-# Rerun's worker pool (rayon, loaded only with --rerun) likewise gets one thread.
-for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "RAYON_NUM_THREADS"):
-    os.environ.setdefault(_variable, "1")
+"""The allocator (``docs/design.md`` §2, §4, §6): pure algorithms (``allocation``), the public API
+(``allocator``), the deadline-monitored step path (``monitor``, ``packets``), the transports and the daemon."""
+import mpca.schemas  # noqa: F401  (first: one BLAS thread, before numpy loads)

@@ -6,7 +6,7 @@
     result = alloc.step(Demand(y_des=y, effectiveness=G, preview=r, actuator_state=x))
     result.command_rad, result.unallocated, result.saturation, result.status, result.compute_time_s
 
-This is the thin shell around the pure algorithms of ``service.allocation``: it checks every demand at the
+This is the thin shell around the pure algorithms of ``mpca.service.allocation``: it checks every demand at the
 boundary (:class:`DemandError` names what is wrong), times the step with a monotonic clock, and checks that
 the command it returns is finite (the allocators themselves project it onto the limits in force).
 """
@@ -23,8 +23,8 @@ from .allocation.mpca import MPCA
 from .allocation.pinv import PseudoInverse
 from .allocation.settings import MOICSettings, MPCASettings, PinvSettings, WLSSettings, settings_from_mapping
 from .allocation.wls import WLS
-from .allocation.types import AllocationResult, Demand, Failure
-from .vehicle import DEFAULT_VEHICLE, Vehicle, load_vehicle
+from mpca.schemas.contract import AllocationResult, Demand, Failure
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, Vehicle, load_vehicle
 
 # name -> (allocator, its settings type). MPCA is the paper's; MOIC its static baseline (eq. 5); pinv and wls
 # the static peers (PX4's weighted pseudo-inverse with redistribution, Härkegård's active-set WLS).

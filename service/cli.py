@@ -12,7 +12,7 @@ from .allocation.settings import MPCASettings, TrackingSolver
 from .daemon import AllocatorDaemon, ZenohTransport, config_document
 from .mavlink_endpoint import MavlinkEndpoint, load_key
 from .monitor import StepMonitor
-from .vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
 
 

@@ -1,4 +1,4 @@
-"""The allocator daemon's Zenoh shell around :class:`~service.monitor.StepMonitor` (DESIGN.md §5-§7).
+"""The allocator daemon's Zenoh shell around :class:`~mpca.service.monitor.StepMonitor` (DESIGN.md §5-§7).
 
 Subscribes to ``mpca/<id>/demand`` and ``mpca/<id>/failure``; publishes ``mpca/<id>/surfaces`` (one per
 answered demand, and one per period while STALE) and ``mpca/<id>/status`` (5 Hz); declares the liveliness
@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from schemas import keys, wire
+from mpca.schemas import keys, wire
 
 from .monitor import STALE_PERIODS, Method, RejectCause, StatusFlags, StepMonitor
 
@@ -115,7 +115,7 @@ class PacketServer:
 class AllocatorDaemon:
     """One vehicle's allocator service: one step thread behind any number of transports.
 
-    Transports (:class:`ZenohTransport`, ``service.mavlink_endpoint.MavlinkEndpoint``) hand demand packets
+    Transports (:class:`ZenohTransport`, ``mpca.service.mavlink_endpoint.MavlinkEndpoint``) hand demand packets
     to :meth:`submit_demand` with a ``reply(outcome)`` callable, and anything that must touch the allocators
     (a failure report) to :meth:`submit_call`; both only queue and return. The step thread runs the calls
     first, then the demand, and replies on the transport the demand came from. Each transport also gets the

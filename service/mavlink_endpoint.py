@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas import mavlink_mpca as mav
-from schemas import wire
+from mpca.schemas import mavlink_mpca as mav
+from mpca.schemas import wire
 
-from .allocation.types import Failure, FailureKind
-from .monitor import RejectCause
+from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.contract import RejectCause
 
 log = logging.getLogger("mpca.allocator.mavlink")
 
@@ -76,7 +76,7 @@ def normalised(command_rad: np.ndarray, lower: np.ndarray, upper: np.ndarray, ch
 
 
 class MavlinkEndpoint:
-    """A transport of :class:`~service.daemon.AllocatorDaemon` on one UDP socket."""
+    """A transport of :class:`~mpca.service.daemon.AllocatorDaemon` on one UDP socket."""
 
     def __init__(self, address: str, vehicle, signing_key: bytes | None = None):
         self.host, self.port = parse_address(address)

@@ -20,12 +20,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas.wire import Method, RejectCause, StatusFlags
+from mpca.schemas.contract import Method, RejectCause, StatusFlags
 
 from .allocation.moic import MOIC
 from .allocation.mpca import MPCA
 from .allocation.settings import MOICSettings, MPCASettings
-from .allocation.types import USABLE, AllocationResult, Demand, Failure, FailureKind, SolveStatus
+from mpca.schemas.contract import USABLE, AllocationResult, Demand, Failure, FailureKind, SolveStatus
 
 PRIMARY_SHARE = 0.5       # of the budget the primary may use before the fallback must answer instead
 OSQP_LIMIT_MARGIN = 0.8   # OSQP's own time limit: this fraction of the primary's share (its setup and checks)

@@ -25,8 +25,8 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from service.allocation.types import Failure, FailureKind
-from service.vehicle import Vehicle
+from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.vehicle import Vehicle
 
 _TOL = 1e-12
 

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.allocation.types import Failure, FailureKind
-from service.vehicle import Vehicle
+from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.vehicle import Vehicle
 
 
 @dataclass(frozen=True)

@@ -7,11 +7,11 @@
     mpca-sim --scenario-file my_case.toml --vehicle my_vehicle.toml --allocator mpca
 
 The run is in-process: the allocator is ``Allocator(scenario_vehicle(scenario, base_vehicle), method)``, driven by
-``sim_client.loop.run``. The summary gives the pitch-rate MSE and max error, the roll and yaw max errors (rad/s,
+``mpca.sim_client.loop.run``. The summary gives the pitch-rate MSE and max error, the roll and yaw max errors (rad/s,
 deg/s in brackets), whether the run went unstable (a body rate beyond ±3 rad/s), the allocator's compute time per
 step (p50/p99, ms), the solver statuses, surface saturation, the wall time and the number of steps. ``--json``
-writes the metrics object described in ``sim_client.report``. ``--rerun MODE`` sends live telemetry to the Rerun
-viewer (``off``, ``save=FILE``, ``connect[=URL]``, ``serve[=PORT]``, ``spawn[=PORT]``; see ``sim_client.telemetry``);
+writes the metrics object described in ``mpca.sim_client.report``. ``--rerun MODE`` sends live telemetry to the Rerun
+viewer (``off``, ``save=FILE``, ``connect[=URL]``, ``serve[=PORT]``, ``spawn[=PORT]``; see ``mpca.sim_client.telemetry``);
 the summary then says where it went and what logging cost per step.
 
 Exit codes: 0 done (also for an unstable run: that is a result, not an error); 2 bad usage, an unknown scenario id,
@@ -30,12 +30,12 @@ import threading
 import time
 from pathlib import Path
 
-from service.vehicle import DEFAULT_VEHICLE, VehicleFileError
-from service.zenoh_session import DEFAULT_ENDPOINT
-from sim_client.report import CaseReport, deg, load_base_vehicle, run_case
-from sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
-from service.allocation.settings import MPCASettings, TrackingSolver
-from sim_client.telemetry import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError
+from mpca.service.zenoh_session import DEFAULT_ENDPOINT
+from mpca.sim_client.report import CaseReport, deg, load_base_vehicle, run_case
+from mpca.sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
+from mpca.service.allocation.settings import MPCASettings, TrackingSolver
+from mpca.sim_client.telemetry import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
 
 PROG = "mpca-sim"
 
@@ -190,9 +190,9 @@ def format_summary(rep: CaseReport) -> str:
 
 def _zenoh_link(args, base, scenario):
     """(session, ZenohLink) to the allocator, which must be alive and model this run's actuators."""
-    from service.zenoh_session import open_session
-    from sim_client.loop import scenario_vehicle
-    from sim_client.zenoh_link import ZenohLink
+    from mpca.service.zenoh_session import open_session
+    from mpca.sim_client.loop import scenario_vehicle
+    from mpca.sim_client.zenoh_link import ZenohLink
     try:
         session = open_session(args.zenoh_mode, connect=[args.connect], retry_s=args.wait_allocator)
     except Exception as err:   # zenoh's own error type: a bad endpoint
@@ -216,8 +216,8 @@ def _zenoh_link(args, base, scenario):
 
 def _mavlink_link(args, base, scenario):
     """A MavlinkLink to the allocator at ``--mavlink``, which must answer within ``--wait-allocator``."""
-    from sim_client.loop import scenario_vehicle
-    from sim_client.mavlink_link import MavlinkLink
+    from mpca.sim_client.loop import scenario_vehicle
+    from mpca.sim_client.mavlink_link import MavlinkLink
     try:
         link = MavlinkLink(scenario_vehicle(scenario, base), args.mavlink, clock=args.clock)
     except ValueError as err:
@@ -353,9 +353,9 @@ def _open_telemetry(args, base, scenario, link=None):
     Over a transport the recording id is the run's, so the daemon's ``--rerun`` joins the same recording."""
     if not args.rerun.enabled:
         return None
-    from service.telemetry import recording_id
-    from sim_client.loop import scenario_vehicle
-    from sim_client.telemetry import Telemetry
+    from mpca.service.telemetry import recording_id
+    from mpca.sim_client.loop import scenario_vehicle
+    from mpca.sim_client.telemetry import Telemetry
     try:
         return Telemetry(args.rerun, scenario_vehicle(scenario, base), scenario_id=scenario.id,
                          allocator=args.allocator, recording_id=None if link is None else recording_id(link.run_id))

@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim_client.aero import TruthAero
+from mpca.sim_client.aero import TruthAero
 
 TS = 0.02
 HORIZON = 10

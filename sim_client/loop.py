@@ -13,7 +13,7 @@ At each step k (T_s = 0.02 s, t_k = k T_s):
    integrated with RK4 (default 2 substeps of 10 ms, the surface moment sampled from the actuator trajectory).
 
 Initial condition: ω = 0, α = α_0, β = 0, the reference model at rest, surfaces at their preferred deflections
-(which trim the healthy vehicle exactly, see ``sim_client.aero``). Failures due at t = 0 are applied first (the
+(which trim the healthy vehicle exactly, see ``mpca.sim_client.aero``). Failures due at t = 0 are applied first (the
 surface placed at its lock position, a floating one at −α_0) and, with ``trim_initial`` (default), the healthy
 surfaces are then re-trimmed (minimum-norm change, Gauss-Newton on the truth) so that the run starts in
 equilibrium: the failure happened before the segment, as the paper's shrunk-limits model implies.
@@ -30,14 +30,14 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from service.allocation.types import AllocationResult, Demand, Failure, FailureKind
-from service.vehicle import Vehicle
-from sim_client.actuators import TruthActuators
-from sim_client.aero import TruthAero, effectiveness_scale
-from sim_client.command import rate_command
-from sim_client.controller import HORIZON, TS, FlightController, Gains, Predictor
-from sim_client.rigid_body import RigidBody
-from sim_client.scenarios import Scenario, scenario_vehicle
+from mpca.schemas.contract import AllocationResult, Demand, Failure, FailureKind
+from mpca.schemas.vehicle import Vehicle
+from mpca.sim_client.actuators import TruthActuators
+from mpca.sim_client.aero import TruthAero, effectiveness_scale
+from mpca.sim_client.command import rate_command
+from mpca.sim_client.controller import HORIZON, TS, FlightController, Gains, Predictor
+from mpca.sim_client.rigid_body import RigidBody
+from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 
 __all__ = ["AllocatorLink", "StepObserver", "Metrics", "RunResult", "run", "scenario_vehicle", "compute_metrics",
            "initial_trim", "UNSTABLE_RATE_RAD_S"]
@@ -56,7 +56,7 @@ class AllocatorLink(Protocol):
 
 
 class StepObserver(Protocol):
-    """Told of each failure and each recorded step as the run goes (live telemetry: ``sim_client.telemetry``).
+    """Told of each failure and each recorded step as the run goes (live telemetry: ``mpca.sim_client.telemetry``).
 
     Arguments are the loop's own arrays (SI, rad), valid only during the call: copy what you keep.
     """

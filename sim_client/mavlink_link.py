@@ -9,8 +9,8 @@ import socket
 import threading
 import time
 
-from schemas import mavlink_mpca as mav
-from schemas import wire
+from mpca.schemas import mavlink_mpca as mav
+from mpca.schemas import wire
 
 from .transport_link import TransportLink
 

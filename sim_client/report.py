@@ -2,8 +2,8 @@
 
 :func:`run_case` builds the allocator the way the loop requires (``Allocator(scenario_vehicle(scenario, base),
 method)``), wraps it in a :class:`RecordingLink` that keeps the per-step solver status, iteration count and
-saturation flags (the loop's :class:`~sim_client.loop.RunResult` keeps the command and the method, not those), runs
-:func:`sim_client.loop.run` and returns a :class:`CaseReport`.
+saturation flags (the loop's :class:`~mpca.sim_client.loop.RunResult` keeps the command and the method, not those), runs
+:func:`mpca.sim_client.loop.run` and returns a :class:`CaseReport`.
 
 JSON layout of a run (:meth:`CaseReport.to_json`), rates in rad/s, MSE in (rad/s)², times in ms unless named
 ``_s``::
@@ -35,16 +35,16 @@ from typing import Callable
 
 import numpy as np
 
-from service.allocation.types import AllocationResult, Demand, Failure, Saturation, SolveStatus
-from service.allocator import Allocator
-from service.vehicle import Vehicle, load_vehicle
-from sim_client.loop import RunResult, run
-from sim_client.scenarios import Scenario, scenario_vehicle
+from mpca.schemas.contract import AllocationResult, Demand, Failure, Saturation, SolveStatus
+from mpca.service.allocator import Allocator
+from mpca.schemas.vehicle import Vehicle, load_vehicle
+from mpca.sim_client.loop import RunResult, run
+from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 
 __all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
            "native_stdout_to_stderr", "deg", "finite_or_none"]
 
-IN_PROCESS_ALLOCATORS = ("mpca", "moic", "pinv", "wls")  # Allocator methods run in-process (service.allocator.METHODS)
+IN_PROCESS_ALLOCATORS = ("mpca", "moic", "pinv", "wls")  # Allocator methods run in-process (mpca.service.allocator.METHODS)
 
 
 def deg(x: float) -> float:
@@ -95,7 +95,7 @@ def _flush_c_stdio() -> None:
 
 
 class RecordingLink:
-    """An :class:`~sim_client.loop.AllocatorLink` that forwards to ``inner`` and records each step's diagnostics.
+    """An :class:`~mpca.sim_client.loop.AllocatorLink` that forwards to ``inner`` and records each step's diagnostics.
 
     The first step runs inside :func:`native_stdout_to_stderr`, since the solvers are set up lazily on it.
     """
@@ -186,7 +186,7 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
              link=None, telemetry=None, settings=None) -> CaseReport:
     """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS),
     or with ``link`` (an allocator link built for the scenario's vehicle, e.g. over Zenoh) when given.
-    ``telemetry``: a ``sim_client.telemetry.Telemetry`` (any ``loop.StepObserver``) fed as the run goes; the
+    ``telemetry``: a ``mpca.sim_client.telemetry.Telemetry`` (any ``loop.StepObserver``) fed as the run goes; the
     caller opens and closes it.
 
     ``duration_s`` None: the scenario's own duration. ``base_vehicle`` None: the default vehicle file.

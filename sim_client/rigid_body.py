@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from sim_client.aero import TruthAero
+from mpca.sim_client.aero import TruthAero
 
 
 class RigidBody:

@@ -7,7 +7,7 @@ reading, DESIGN.md §3).
 
 Failure time: the paper does not give one; it models the lock by shrinking the surface's limits for the run, so
 the table scenarios fail at t = 0 and the run starts trimmed with the failed surface already at its lock position
-(see ``sim_client.loop``). A custom file can fail any surface at any time ("the right tail locks mid-flight").
+(see ``mpca.sim_client.loop``). A custom file can fail any surface at any time ("the right tail locks mid-flight").
 
 Custom scenario file (TOML; unknown keys are refused, errors name the key and the value)::
 
@@ -37,8 +37,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.allocation.types import Failure, FailureKind
-from service.vehicle import Vehicle, load_vehicle
+from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.vehicle import Vehicle, load_vehicle
 
 LOCK_IN_PLACE = math.nan  # Failure.position_rad for a LOCKED surface that stays where it is at the failure time
 

@@ -15,7 +15,7 @@ Modes (:func:`parse_rerun_mode`), as ``--rerun`` takes them:
   without one it is refused with an error rather than started. The viewer's usage analytics are switched off
   (``rerun analytics disable``) before it starts. The viewer outlives the run.
 
-How it is fed: :func:`sim_client.loop.run` calls :meth:`Telemetry.step` once per step and
+How it is fed: :func:`mpca.sim_client.loop.run` calls :meth:`Telemetry.step` once per step and
 :meth:`Telemetry.failure` at each failure (its ``observer``). ``step`` only copies a dozen small vectors into
 preallocated buffers and compares the method and status with the previous step's (a few microseconds, measured
 in :attr:`Telemetry.stats` and by ``tools/bench_telemetry.py``). Full buffers go to a background thread that
@@ -26,7 +26,7 @@ fast in-process run sends a few large batches. The attitude for the 3D view is i
 rates (quaternion, rate held over each step) starting at pitch = α₀; it is a picture, not a navigation state.
 
 Timelines: ``sim_time`` (duration, s, t_k = k·T_s) and ``step`` (sequence k). Entity paths and the layout:
-:mod:`sim_client.telemetry_scene`.
+:mod:`mpca.sim_client.telemetry_scene`.
 """
 from __future__ import annotations
 
@@ -45,10 +45,10 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from service.allocation.effectiveness import FailureSet, apply_failures
-from service.allocation.types import AllocationResult, Failure, FailureKind, SolveStatus
-from sim_client.controller import TS
-from sim_client.telemetry_scene import (AXES, FAILED_RGB, HEALTHY_RGB, blueprint, log_static, per_step_paths,
+from mpca.service.allocation.effectiveness import FailureSet, apply_failures
+from mpca.schemas.contract import AllocationResult, Failure, FailureKind, SolveStatus
+from mpca.sim_client.controller import TS
+from mpca.sim_client.telemetry_scene import (AXES, FAILED_RGB, HEALTHY_RGB, blueprint, log_static, per_step_paths,
                                         surface_mounts)
 
 __all__ = ["RerunMode", "TelemetryError", "Telemetry", "TelemetryStats", "parse_rerun_mode", "DEFAULT_PORT",

@@ -1,7 +1,7 @@
 """What the Rerun telemetry shows and where: entity paths, series styles, the 3D vehicle, and the blueprint.
 
 Everything here is static (logged once, before the first step) or pure; the per-step columns are sent by
-:mod:`sim_client.telemetry`. Plots are in degrees (deg/s, deg/s², deg) and milliseconds, the units a GNC engineer
+:mod:`mpca.sim_client.telemetry`. Plots are in degrees (deg/s, deg/s², deg) and milliseconds, the units a GNC engineer
 reads; the recording itself is only for viewing, the numbers of record stay in ``RunResult`` (SI, rad).
 
 Entity paths (``<s>`` is each surface's name from the vehicle file, e.g. ``right_flap``)::

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from schemas import wire
-from service.allocation.types import AllocationResult, Demand, Failure, FailureKind, SolveStatus
+from mpca.schemas import wire
+from mpca.schemas.contract import AllocationResult, Demand, Failure, FailureKind, SolveStatus
 
 log = logging.getLogger("mpca.sim")
 

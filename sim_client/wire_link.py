@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
-from schemas import wire
-from service.allocation.types import AllocationResult, Demand, Failure, SolveStatus
-from service.daemon import PacketServer
-from service.monitor import StepMonitor
+from mpca.schemas import wire
+from mpca.schemas.contract import AllocationResult, Demand, Failure, SolveStatus
+from mpca.service.daemon import PacketServer
+from mpca.service.monitor import StepMonitor
 
 METHOD_NAMES = {1: "mpca", 2: "moic", 3: "hold"}
 

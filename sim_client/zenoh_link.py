@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 
-from schemas import keys, wire
+from mpca.schemas import keys, wire
 
 from .transport_link import TransportLink
 

@@ -1,7 +1,7 @@
 """Shared fixtures: allocator daemons as real processes on loopback, stopped by their own pid."""
 from __future__ import annotations
 
-import service  # noqa: F401  (first: one BLAS thread in the test process too, as in the daemon)
+import mpca.service  # noqa: F401  (first: one BLAS thread in the test process too, as in the daemon)
 import socket
 import subprocess
 import sys
@@ -23,7 +23,7 @@ class AllocatorProcess:
     """``mpca-allocator`` in a subprocess; ``stop`` by its own pid (SIGTERM, then SIGKILL)."""
 
     def __init__(self, *args: str):
-        self.args = [sys.executable, "-m", "service.cli", "--log-level", "WARNING", *args]
+        self.args = [sys.executable, "-m", "mpca.service.cli", "--log-level", "WARNING", *args]
         self.proc = subprocess.Popen(self.args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
     def kill(self) -> None:

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from service.allocation.actuator import ActuatorModel, continuous_model, prediction_matrices, zoh_discretise
-from service.vehicle import load_vehicle
+from mpca.service.allocation.actuator import ActuatorModel, continuous_model, prediction_matrices, zoh_discretise
+from mpca.schemas.vehicle import load_vehicle
 
 DT_S = 0.02
 RK4_SUBSTEPS = 2000          # 1e-5 s: truncation error ~ (h·ωn)^5 per substep, far below roundoff here

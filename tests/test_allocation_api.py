@@ -4,11 +4,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from service.allocation.effectiveness import LOCK_HALF_BAND_RAD
-from service.allocation.settings import MOICSettings, MPCASettings
-from service.allocation.types import AllocationResult, Demand, Failure, FailureKind, Saturation, SolveStatus
-from service.allocator import Allocator, DemandError
-from service.vehicle import DEFAULT_VEHICLE, load_vehicle
+from mpca.service.allocation.effectiveness import LOCK_HALF_BAND_RAD
+from mpca.service.allocation.settings import MOICSettings, MPCASettings
+from mpca.schemas.contract import AllocationResult, Demand, Failure, FailureKind, Saturation, SolveStatus
+from mpca.service.allocator import Allocator, DemandError
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, load_vehicle
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.allocation.actuator import ActuatorModel
-from service.allocation.effectiveness import LOCK_HALF_BAND_RAD
-from service.allocation.moic import MOIC
-from service.allocation.mpca import MPCA
-from service.allocation.types import USABLE
-from service.vehicle import load_vehicle
+from mpca.service.allocation.actuator import ActuatorModel
+from mpca.service.allocation.effectiveness import LOCK_HALF_BAND_RAD
+from mpca.service.allocation.moic import MOIC
+from mpca.service.allocation.mpca import MPCA
+from mpca.schemas.contract import USABLE
+from mpca.schemas.vehicle import load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from step_sequences import (FLOATING_SURFACE, LOCKED_SURFACE, SEGMENTS, generate_steps,  # noqa: E402

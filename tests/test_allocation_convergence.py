@@ -14,13 +14,13 @@ import math
 import numpy as np
 import pytest
 
-from service.allocation.actuator import ActuatorModel
-from service.allocation.effectiveness import axis_scale
-from service.allocation.moic import MOIC
-from service.allocation.mpca import MPCA
-from service.allocation.settings import MPCASettings, PreferredInput, TargetSettings
-from service.allocation.types import USABLE, Demand
-from service.vehicle import load_vehicle
+from mpca.service.allocation.actuator import ActuatorModel
+from mpca.service.allocation.effectiveness import axis_scale
+from mpca.service.allocation.moic import MOIC
+from mpca.service.allocation.mpca import MPCA
+from mpca.service.allocation.settings import MPCASettings, PreferredInput, TargetSettings
+from mpca.schemas.contract import USABLE, Demand
+from mpca.schemas.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()

@@ -9,11 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from service.allocation.actuator import ActuatorModel
-from service.allocation.effectiveness import LOCK_HALF_BAND_RAD, FailureSet, apply_failures
-from service.allocation.types import USABLE, Demand, Failure, FailureKind
-from service.allocator import Allocator
-from service.vehicle import load_vehicle
+from mpca.service.allocation.actuator import ActuatorModel
+from mpca.service.allocation.effectiveness import LOCK_HALF_BAND_RAD, FailureSet, apply_failures
+from mpca.schemas.contract import USABLE, Demand, Failure, FailureKind
+from mpca.service.allocator import Allocator
+from mpca.schemas.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()

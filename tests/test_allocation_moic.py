@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from service.allocation.moic import MOIC, rate_limited_box
-from service.allocation.reference import ReferenceSolver
-from service.allocation.settings import MOICSettings
-from service.allocation.types import Demand, SolveStatus
-from service.vehicle import load_vehicle
+from mpca.service.allocation.moic import MOIC, rate_limited_box
+from mpca.service.allocation.reference import ReferenceSolver
+from mpca.service.allocation.settings import MOICSettings
+from mpca.schemas.contract import Demand, SolveStatus
+from mpca.schemas.vehicle import load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from step_sequences import generate_steps, replay  # noqa: E402

@@ -20,14 +20,14 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from service.allocation.effectiveness import axis_scale
-from service.allocation.mpca import MPCA
-from service.allocation.qp import OsqpSettings
-from service.allocation.reference import ReferenceSolver
-from service.allocation.settings import MPCASettings, PreferredInput, TargetSettings
-from service.allocation.tracking import terminal_weight
-from service.allocation.types import Demand, SolveStatus
-from service.vehicle import load_vehicle
+from mpca.service.allocation.effectiveness import axis_scale
+from mpca.service.allocation.mpca import MPCA
+from mpca.service.allocation.qp import OsqpSettings
+from mpca.service.allocation.reference import ReferenceSolver
+from mpca.service.allocation.settings import MPCASettings, PreferredInput, TargetSettings
+from mpca.service.allocation.tracking import terminal_weight
+from mpca.schemas.contract import Demand, SolveStatus
+from mpca.schemas.vehicle import load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from step_sequences import generate_steps, replay  # noqa: E402

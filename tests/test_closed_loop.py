@@ -1,9 +1,9 @@
 """The closed loop with the real allocators (issue 3): T1-1 flies with both, and MPCA tracks better."""
 import pytest
 
-from service.allocator import Allocator
-from sim_client.loop import run, scenario_vehicle
-from sim_client.scenarios import get_scenario
+from mpca.service.allocator import Allocator
+from mpca.sim_client.loop import run, scenario_vehicle
+from mpca.sim_client.scenarios import get_scenario
 
 
 @pytest.mark.parametrize("case", ["T1-1", "T2-6"])

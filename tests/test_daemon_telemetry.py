@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from service.telemetry import recording_id
-from service.zenoh_session import open_session
-from sim_client.loop import run, scenario_vehicle
-from sim_client.scenarios import get_scenario
-from sim_client.zenoh_link import ZenohLink
+from mpca.service.telemetry import recording_id
+from mpca.service.zenoh_session import open_session
+from mpca.sim_client.loop import run, scenario_vehicle
+from mpca.sim_client.scenarios import get_scenario
+from mpca.sim_client.zenoh_link import ZenohLink
 from tests.conftest import free_port
 from tests.test_telemetry import read_recording
 

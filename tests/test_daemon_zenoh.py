@@ -9,15 +9,15 @@ import threading
 import numpy as np
 import pytest
 
-from schemas import keys, wire
-from schemas.wire import RejectCause, StatusFlags
-from service.allocation.types import Demand, Failure, FailureKind
-from service.vehicle import load_vehicle
-from service.zenoh_session import open_session
-from sim_client.loop import run, scenario_vehicle
-from sim_client.scenarios import get_scenario
-from sim_client.wire_link import WireLink
-from sim_client.zenoh_link import ZenohLink
+from mpca.schemas import keys, wire
+from mpca.schemas.wire import RejectCause, StatusFlags
+from mpca.schemas.contract import Demand, Failure, FailureKind
+from mpca.schemas.vehicle import load_vehicle
+from mpca.service.zenoh_session import open_session
+from mpca.sim_client.loop import run, scenario_vehicle
+from mpca.sim_client.scenarios import get_scenario
+from mpca.sim_client.wire_link import WireLink
+from mpca.sim_client.zenoh_link import ZenohLink
 from tests.conftest import free_port, wait_until
 from tests.test_wire import frame
 

@@ -19,15 +19,15 @@ import numpy as np
 import pytest
 from scipy import sparse
 
-from service.allocation.lcp import LcpSolver, Termination, lemke
-from service.allocation.mpca import MPCA
-from service.allocation.qp import INFINITY, OsqpSettings, OsqpSolver, QuadraticProgram
-from service.allocation.reference import ReferenceSolver
-from service.allocation.settings import (LcpSettings, LcpWarmStart, MPCASettings, TrackingSolver,
+from mpca.service.allocation.lcp import LcpSolver, Termination, lemke
+from mpca.service.allocation.mpca import MPCA
+from mpca.service.allocation.qp import INFINITY, OsqpSettings, OsqpSolver, QuadraticProgram
+from mpca.service.allocation.reference import ReferenceSolver
+from mpca.service.allocation.settings import (LcpSettings, LcpWarmStart, MPCASettings, TrackingSolver,
                                          settings_from_mapping)
-from service.allocation.types import Demand, Failure, FailureKind, SolveStatus
-from service.allocator import Allocator
-from service.vehicle import load_vehicle
+from mpca.schemas.contract import Demand, Failure, FailureKind, SolveStatus
+from mpca.service.allocator import Allocator
+from mpca.schemas.vehicle import load_vehicle
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tools"))
 from step_sequences import generate_steps, replay  # noqa: E402

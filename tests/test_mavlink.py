@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common
 
-from schemas import wire
-from service.allocation.types import Demand
-from service.vehicle import load_vehicle
-from sim_client.loop import run, scenario_vehicle
-from sim_client.mavlink_link import MavlinkLink
-from sim_client.scenarios import get_scenario
-from sim_client.wire_link import WireLink
+from mpca.schemas import wire
+from mpca.schemas.contract import Demand
+from mpca.schemas.vehicle import load_vehicle
+from mpca.sim_client.loop import run, scenario_vehicle
+from mpca.sim_client.mavlink_link import MavlinkLink
+from mpca.sim_client.scenarios import get_scenario
+from mpca.sim_client.wire_link import WireLink
 from tests.conftest import free_port, wait_until
 
 VEHICLE = load_vehicle()

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from service.allocation.types import Failure, FailureKind
-from service.vehicle import load_vehicle
-from sim_client.actuators import TruthActuators
-from sim_client.scenarios import LOCK_IN_PLACE
+from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.vehicle import load_vehicle
+from mpca.sim_client.actuators import TruthActuators
+from mpca.sim_client.scenarios import LOCK_IN_PLACE
 
 VEH = load_vehicle().with_actuators(0.5, {"wing": 20.0, "tail": 12.0, "body": 10.0})
 LO, HI, RMAX = VEH.lower_rad, VEH.upper_rad, VEH.rate_max_rad_s

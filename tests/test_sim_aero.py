@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from service.allocation.types import Failure, FailureKind
-from service.vehicle import load_vehicle
-from sim_client.aero import TruthAero, effectiveness_scale
-from sim_client.rigid_body import RigidBody
+from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.vehicle import load_vehicle
+from mpca.sim_client.aero import TruthAero, effectiveness_scale
+from mpca.sim_client.rigid_body import RigidBody
 
 VEH = load_vehicle()
 AERO = TruthAero(VEH)

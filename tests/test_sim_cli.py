@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_client.cli import main
+from mpca.sim_client.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 METRIC_KEYS = {"mse", "max_err", "roll_max", "yaw_max", "unstable"}

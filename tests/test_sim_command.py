@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from sim_client.command import DURATION_S, PITCH_SCHEDULE_DEG_S, TRANSITION_S, pitch_rate_command, rate_command
+from mpca.sim_client.command import DURATION_S, PITCH_SCHEDULE_DEG_S, TRANSITION_S, pitch_rate_command, rate_command
 
 T = np.linspace(0.0, DURATION_S, 50001)
 

@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from service.allocation.types import AllocationResult, Failure, FailureKind, SolveStatus
-from sim_client.aero import TruthAero
-from sim_client.loop import UNSTABLE_RATE_RAD_S, compute_metrics, run
-from sim_client.scenarios import LOCK_IN_PLACE, Scenario, get_scenario, scenario_vehicle
+from mpca.schemas.contract import AllocationResult, Failure, FailureKind, SolveStatus
+from mpca.sim_client.aero import TruthAero
+from mpca.sim_client.loop import UNSTABLE_RATE_RAD_S, compute_metrics, run
+from mpca.sim_client.scenarios import LOCK_IN_PLACE, Scenario, get_scenario, scenario_vehicle
 
 N = 10
 

@@ -3,9 +3,9 @@ import math
 
 import pytest
 
-from service.allocation.types import FailureKind
-from service.vehicle import load_vehicle
-from sim_client.scenarios import (PAPER_RESULTS, SCENARIO_IDS, ScenarioFileError, get_scenario, load_scenario_file,
+from mpca.schemas.contract import FailureKind
+from mpca.schemas.vehicle import load_vehicle
+from mpca.sim_client.scenarios import (PAPER_RESULTS, SCENARIO_IDS, ScenarioFileError, get_scenario, load_scenario_file,
                                   scenario_vehicle)
 
 BASE = load_vehicle()

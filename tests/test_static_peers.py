@@ -13,14 +13,14 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from service.allocation.effectiveness import LOCK_HALF_BAND_RAD
-from service.allocation.moic import rate_limited_box
-from service.allocation.pinv import PseudoInverse, redistributed_pinv, weighted_pinv
-from service.allocation.settings import PinvSettings, WLSSettings
-from service.allocation.types import Demand, Failure, FailureKind, Saturation, SolveStatus
-from service.allocation.wls import WLS, wls_active_set
-from service.allocator import Allocator
-from service.vehicle import load_vehicle
+from mpca.service.allocation.effectiveness import LOCK_HALF_BAND_RAD
+from mpca.service.allocation.moic import rate_limited_box
+from mpca.service.allocation.pinv import PseudoInverse, redistributed_pinv, weighted_pinv
+from mpca.service.allocation.settings import PinvSettings, WLSSettings
+from mpca.schemas.contract import Demand, Failure, FailureKind, Saturation, SolveStatus
+from mpca.service.allocation.wls import WLS, wls_active_set
+from mpca.service.allocator import Allocator
+from mpca.schemas.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()

@@ -14,15 +14,15 @@ import pyarrow as pa
 import pytest
 import rerun as rr
 
-from service.allocation.types import AllocationResult, Failure, FailureKind
-from service.allocator import Allocator
-from sim_client.cli import main
-from sim_client.loop import run
-from sim_client.report import load_base_vehicle, run_case
-from sim_client.scenarios import Scenario, get_scenario, scenario_vehicle
-from sim_client.telemetry import (DEFAULT_CONNECT_URL, RerunMode, Telemetry, TelemetryError, integrate_attitude,
+from mpca.schemas.contract import AllocationResult, Failure, FailureKind
+from mpca.service.allocator import Allocator
+from mpca.sim_client.cli import main
+from mpca.sim_client.loop import run
+from mpca.sim_client.report import load_base_vehicle, run_case
+from mpca.sim_client.scenarios import Scenario, get_scenario, scenario_vehicle
+from mpca.sim_client.telemetry import (DEFAULT_CONNECT_URL, RerunMode, Telemetry, TelemetryError, integrate_attitude,
                                   parse_rerun_mode, rerun_executable)
-from sim_client.telemetry_scene import per_step_paths
+from mpca.sim_client.telemetry_scene import per_step_paths
 
 from .conftest import free_port
 

@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from service.vehicle import DEFAULT_VEHICLE, MAX_SURFACES, VehicleFileError, load_vehicle
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, MAX_SURFACES, VehicleFileError, load_vehicle
 
 TEXT = DEFAULT_VEHICLE.read_text(encoding="utf-8")
 FIRST_SURFACE = TEXT.index("[[surface]]")

@@ -1,4 +1,4 @@
-"""schemas.wire: round trips to float32 precision, every rejection cause from real malformed frames, and a seeded
+"""mpca.schemas.wire: round trips to float32 precision, every rejection cause from real malformed frames, and a seeded
 fuzz of 10,000 packets that raises nothing but WireError."""
 import random
 import struct
@@ -6,10 +6,10 @@ import struct
 import numpy as np
 import pytest
 
-from schemas import wire
-from schemas import mavlink_mpca as mav
-from schemas.wire import RejectCause, WireError
-from service.allocation.types import Demand, Failure, FailureKind
+from mpca.schemas import wire
+from mpca.schemas import mavlink_mpca as mav
+from mpca.schemas.wire import RejectCause, WireError
+from mpca.schemas.contract import Demand, Failure, FailureKind
 
 M = 6
 
@@ -142,7 +142,8 @@ def test_status_round_trip():
 
 
 def test_method_names_of_the_allocators_map_to_the_enum():
-    assert [wire.Method.from_name(n) for n in ("mpca", "moic", "hold")] == list(wire.Method)
+    assert [wire.Method.from_name(n) for n in ("mpca", "moic", "hold", "pinv", "wls")] == list(wire.Method)
+    assert all(wire.Method.from_name(m.label) is m for m in wire.Method)
     with pytest.raises(ValueError, match="unknown method"):
         wire.Method.from_name("pseudo-inverse")
 

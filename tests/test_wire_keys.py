@@ -1,7 +1,7 @@
-"""schemas.keys: the Zenoh key expressions of DESIGN.md §5, and vehicle ids that would break them are refused."""
+"""mpca.schemas.keys: the Zenoh key expressions of DESIGN.md §5, and vehicle ids that would break them are refused."""
 import pytest
 
-from schemas import keys
+from mpca.schemas import keys
 
 
 def test_keys_of_one_vehicle():

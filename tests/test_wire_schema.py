@@ -1,6 +1,6 @@
 """The wire schema (schemas/mpca.xml) and its committed codec: regeneration is byte-identical, every message fits a
 MAVLink 2 payload at its largest, the id block is free, CRC_EXTRA rejects a peer built from another schema, and the
-enums of schemas.wire mirror the dialect's."""
+enums of mpca.schemas.contract mirror the dialect's."""
 import importlib.util
 import re
 import shutil
@@ -11,9 +11,9 @@ from pathlib import Path
 import pymavlink
 import pytest
 
-from schemas import generate, wire
-from schemas import mavlink_mpca as mav
-from service.allocation.types import FailureKind
+from mpca.schemas import generate, wire
+from mpca.schemas import mavlink_mpca as mav
+from mpca.schemas.contract import FailureKind
 
 ID_BLOCK = range(53000, 53010)
 MPCA_MESSAGES = ("MPCA_EFFECTIVENESS", "MPCA_ACTUATOR_STATE", "MPCA_DEMAND", "MPCA_FAILURE",
@@ -38,7 +38,7 @@ def test_regenerating_gives_the_committed_codec(tmp_path):
     fresh = generate.generate(tmp_path / generate.CODEC_NAME).read_text(encoding="utf-8")
     assert fresh == committed, (
         f"schemas/mavlink_mpca.py is not what mavgen makes of schemas/mpca.xml (committed with pymavlink {made_with}, "
-        f"installed {version('pymavlink')}): run `python -m schemas.generate` and commit the result")
+        f"installed {version('pymavlink')}): run `python -m mpca.schemas.generate` and commit the result")
 
 
 def test_every_custom_message_packs_at_its_maximum_size_within_255_bytes():

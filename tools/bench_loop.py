@@ -21,12 +21,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from service.zenoh_session import open_session  # noqa: E402  (first: it sets BLAS to one thread before numpy)
+from mpca.service.zenoh_session import open_session  # noqa: E402  (first: it sets BLAS to one thread before numpy)
 import numpy as np  # noqa: E402
-from sim_client.loop import run, scenario_vehicle  # noqa: E402
-from sim_client.scenarios import get_scenario  # noqa: E402
-from sim_client.wire_link import WireLink  # noqa: E402
-from sim_client.zenoh_link import ZenohLink  # noqa: E402
+from mpca.sim_client.loop import run, scenario_vehicle  # noqa: E402
+from mpca.sim_client.scenarios import get_scenario  # noqa: E402
+from mpca.sim_client.wire_link import WireLink  # noqa: E402
+from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
 
 
 def free_port() -> int:
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
     actuators = f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "--listen", endpoint, "--id", "bench",
+    daemon = subprocess.Popen([sys.executable, "-m", "mpca.service.cli", "--listen", endpoint, "--id", "bench",
                                "--actuators", actuators, "--log-level", "WARNING"], cwd=ROOT)
     report = {"scenario": args.scenario}
     session = open_session("peer", connect=[endpoint])

@@ -31,16 +31,16 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import service  # noqa: E402,F401  (first: one BLAS thread, as in the daemon)
+import mpca.service  # noqa: E402,F401  (first: one BLAS thread, as in the daemon)
 import numpy as np  # noqa: E402
 from step_sequences import generate_steps, replay  # noqa: E402
 
-from service.allocation.moic import MOIC  # noqa: E402
-from service.allocation.mpca import MPCA  # noqa: E402
-from service.allocation.pinv import PseudoInverse  # noqa: E402
-from service.allocation.settings import LcpSettings, LcpWarmStart, MPCASettings  # noqa: E402
-from service.allocation.wls import WLS  # noqa: E402
-from service.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
+from mpca.service.allocation.moic import MOIC  # noqa: E402
+from mpca.service.allocation.mpca import MPCA  # noqa: E402
+from mpca.service.allocation.pinv import PseudoInverse  # noqa: E402
+from mpca.service.allocation.settings import LcpSettings, LcpWarmStart, MPCASettings  # noqa: E402
+from mpca.service.allocation.wls import WLS  # noqa: E402
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
 
 PATHS = ("mpca_osqp", "mpca_lcp", "mpca_cvxpy", "moic", "pinv", "wls")
 
@@ -62,9 +62,9 @@ class Recorder:
 
 def record_closed_loop(scenario_id: str, base_vehicle, duration_s: float | None):
     """(vehicle, events) of a closed-loop MPCA run of a paper scenario."""
-    from service.allocator import Allocator
-    from sim_client.loop import run, scenario_vehicle
-    from sim_client.scenarios import get_scenario
+    from mpca.service.allocator import Allocator
+    from mpca.sim_client.loop import run, scenario_vehicle
+    from mpca.sim_client.scenarios import get_scenario
 
     scenario = get_scenario(scenario_id)
     vehicle = scenario_vehicle(scenario, base_vehicle)
@@ -119,7 +119,7 @@ def timed_replay(make, events):
 def reference_replay(vehicle, events, every: int):
     """Time the cvxpy path on every ``every``-th demand, its state handed over from an OSQP twin that steps
     (untimed) through every demand, so that both paths solve the same problems."""
-    from service.allocation.reference import ReferenceSolver  # offline only: never on the step path
+    from mpca.service.allocation.reference import ReferenceSolver  # offline only: never on the step path
 
     def pair():
         return MPCA(vehicle), MPCA(vehicle, solver_factory=ReferenceSolver)

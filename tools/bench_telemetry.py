@@ -22,10 +22,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import service  # noqa: E402,F401  (first: one BLAS thread, as in the daemon)
-from sim_client.report import load_base_vehicle, run_case  # noqa: E402
-from sim_client.scenarios import get_scenario, scenario_vehicle  # noqa: E402
-from sim_client.telemetry import Telemetry, parse_rerun_mode  # noqa: E402
+import mpca.service  # noqa: E402,F401  (first: one BLAS thread, as in the daemon)
+from mpca.sim_client.report import load_base_vehicle, run_case  # noqa: E402
+from mpca.sim_client.scenarios import get_scenario, scenario_vehicle  # noqa: E402
+from mpca.sim_client.telemetry import Telemetry, parse_rerun_mode  # noqa: E402
 
 TARGET_RATIO = 1.5
 

@@ -30,18 +30,18 @@ def main(argv=None) -> int:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     RECORDING.parent.mkdir(exist_ok=True)
     duration = [] if args.duration is None else ["--duration", str(args.duration)]
-    daemon = subprocess.Popen([sys.executable, "-m", "service.cli", "--listen", endpoint, "--id", "demo",
+    daemon = subprocess.Popen([sys.executable, "-m", "mpca.service.cli", "--listen", endpoint, "--id", "demo",
                                "--actuators", "0.7,12,8,5", "--log-level", "INFO"], cwd=ROOT)
     try:
         print(f"== allocator daemon pid {daemon.pid} on {endpoint}; flying {SCENARIO.name} in real time", flush=True)
-        sim = subprocess.run([sys.executable, "-m", "sim_client.cli", "--allocator", "zenoh", "--connect", endpoint,
+        sim = subprocess.run([sys.executable, "-m", "mpca.sim_client.cli", "--allocator", "zenoh", "--connect", endpoint,
                               "--id", "demo", "--clock", "realtime", "--scenario-file", str(SCENARIO),
                               "--rerun", f"save={RECORDING}", "--no-progress", *duration], cwd=ROOT)
     finally:
         daemon.terminate()
         daemon.wait(10)
     print("== the same case in-process with the static baseline (MOIC), for comparison", flush=True)
-    subprocess.run([sys.executable, "-m", "sim_client.cli", "--allocator", "moic", "--scenario-file", str(SCENARIO),
+    subprocess.run([sys.executable, "-m", "mpca.sim_client.cli", "--allocator", "moic", "--scenario-file", str(SCENARIO),
                     "--no-progress", *duration], cwd=ROOT)
     return sim.returncode
 

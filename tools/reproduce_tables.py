@@ -16,7 +16,7 @@ Outputs:
 * ``--json``: ``{"config": {...}, "wall_s": ..., "cases": [{"id": "T1-1", "description": ..., "tail_failure": bool,
   "moic": {...}, "mpca": {...}, "pinv": {...}, "wls": {...}, "paper": {...}, "ratios": {...}, "targets": {...}},
   ...], "targets": {...}}`` (``pinv``/``wls`` when run: ``--allocators``, default all four).
-  ``moic``/``mpca``/``pinv``/``wls`` are the metrics objects of ``sim_client.report`` (``mse``, ``max_err``, ``roll_max``,
+  ``moic``/``mpca``/``pinv``/``wls`` are the metrics objects of ``mpca.sim_client.report`` (``mse``, ``max_err``, ``roll_max``,
   ``yaw_max``, ``unstable`` — rates in rad/s, MSE in (rad/s)² — plus ``wall_s``, ``steps``, compute times and the
   solver/saturation diagnostics); a run that raised has ``{"error": "..."}`` instead.
 * ``--md``: Markdown, one table per paper table: our pitch-rate MSE and max error for both allocators, the paper's,
@@ -49,9 +49,9 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from service.vehicle import VehicleFileError, load_vehicle
-from sim_client.report import finite_or_none, run_case
-from sim_client.scenarios import PAPER_RESULTS, SCENARIO_IDS, SCENARIOS
+from mpca.schemas.vehicle import VehicleFileError, load_vehicle
+from mpca.sim_client.report import finite_or_none, run_case
+from mpca.sim_client.scenarios import PAPER_RESULTS, SCENARIO_IDS, SCENARIOS
 
 PROG = "reproduce_tables"
 METHODS = ("mpca", "moic", "pinv", "wls")  # MPCA first: the longer runs start first, which balances the pool

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.allocation.actuator import ActuatorModel
-from service.allocation.types import Demand, Failure, FailureKind
+from mpca.service.allocation.actuator import ActuatorModel
+from mpca.schemas.contract import Demand, Failure, FailureKind
 
 SEGMENTS = ("nominal", "saturated", "infeasible_target", "locked", "loss", "floating")
 PREVIEW_STEPS = 10

@@ -27,10 +27,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from step_sequences import SEGMENTS, generate_steps, replay  # noqa: E402
 
-from service.allocation.moic import MOIC  # noqa: E402
-from service.allocation.mpca import MPCA  # noqa: E402
-from service.allocation.reference import ReferenceSolver  # noqa: E402
-from service.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
+from mpca.service.allocation.moic import MOIC  # noqa: E402
+from mpca.service.allocation.mpca import MPCA  # noqa: E402
+from mpca.service.allocation.reference import ReferenceSolver  # noqa: E402
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
 
 TOLERANCE_DEG = 0.05  # DESIGN.md §9: first command within 0.05 deg of the reference
 

@@ -15,9 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .types import Failure, FailureKind
-
-LOCK_HALF_BAND_RAD = math.radians(0.05)  # paper §IV.B: a locked surface's limits shrink to ±0.05 deg
+from mpca.schemas.contract import LOCK_HALF_BAND_RAD, Failure, FailureKind
 
 
 @dataclass(frozen=True)

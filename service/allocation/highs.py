@@ -9,7 +9,7 @@ import highspy
 import numpy as np
 
 from .qp import INFINITY, QPSolution, QuadraticProgram
-from .types import SolveStatus
+from mpca.schemas.contract import SolveStatus
 
 
 class HighsSolver:

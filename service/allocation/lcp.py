@@ -78,7 +78,7 @@ from scipy.linalg.lapack import dgetrf as _getrf, dgetrs as _getrs
 
 from .qp import INFINITY, QPSolution, QuadraticProgram
 from .settings import LcpSettings, LcpWarmStart
-from .types import SolveStatus
+from mpca.schemas.contract import SolveStatus
 
 _FINITE = INFINITY / 10            # |bound| at or beyond this is "no bound" (OSQP's convention, qp.py)
 _SINGULAR_RCOND = 1e-14            # a basis whose LU pivots spread more than this is singular

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .types import Saturation
+from mpca.schemas.contract import Saturation
 
 AT_LIMIT_RAD = 1e-6  # a value within this of a bound counts as on it (far below any limit's width)
 

@@ -22,7 +22,7 @@ from .highs import HighsSolver
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import MOICSettings
 from .static import StaticAllocator, rate_limited_box  # noqa: F401  (rate_limited_box: public here too)
-from .types import USABLE, SolveStatus
+from mpca.schemas.contract import USABLE, SolveStatus
 
 
 class MOICProblem:

@@ -27,7 +27,7 @@ from .qp import OsqpSolver
 from .settings import MPCASettings, TrackingSolver
 from .target import TargetProblem
 from .tracking import TrackingProblem
-from .types import AllocationResult, Demand, Failure, FailureKind, SolveStatus
+from mpca.schemas.contract import AllocationResult, Demand, Failure, FailureKind, SolveStatus
 
 _WORST_FIRST = (SolveStatus.FAILED, SolveStatus.TIME_LIMIT, SolveStatus.MAX_ITER, SolveStatus.INACCURATE,
                 SolveStatus.SOLVED)

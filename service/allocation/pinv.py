@@ -32,7 +32,7 @@ import numpy as np
 from .limits import AT_LIMIT_RAD
 from .static import StaticAllocator
 from .settings import PinvSettings
-from .types import SolveStatus
+from mpca.schemas.contract import SolveStatus
 
 
 def diagonal_weights(values, size: int, name: str) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 import osqp
 from scipy import sparse
 
-from .types import SolveStatus
+from mpca.schemas.contract import SolveStatus
 
 INFINITY = float(osqp.constant("OSQP_INFTY"))  # "no bound", as OSQP spells it (1e30)
 

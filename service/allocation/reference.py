@@ -10,7 +10,7 @@ import numpy as np
 from scipy import sparse
 
 from .qp import INFINITY, QPSolution, QuadraticProgram
-from .types import SolveStatus
+from mpca.schemas.contract import SolveStatus
 
 REFERENCE_TOLERANCE = 1e-10  # Clarabel's gap and feasibility tolerances: far tighter than production OSQP
 _FINITE = INFINITY / 10

@@ -7,7 +7,7 @@ import numpy as np
 
 from .effectiveness import FailureSet, apply_failures, validate_failure
 from .limits import saturation_flags
-from .types import AllocationResult, Demand, Failure
+from mpca.schemas.contract import AllocationResult, Demand, Failure
 
 
 def rate_limited_box(previous: np.ndarray, lower: np.ndarray, upper: np.ndarray, rate_max: np.ndarray,

@@ -29,7 +29,7 @@ import numpy as np
 from .pinv import diagonal_weights
 from .static import StaticAllocator
 from .settings import WLSSettings
-from .types import SolveStatus
+from mpca.schemas.contract import SolveStatus
 
 
 def wls_active_set(A: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray, start: np.ndarray,
