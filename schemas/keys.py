@@ -1,4 +1,4 @@
-"""Zenoh key expressions per vehicle id (DESIGN.md §5).
+"""Zenoh key expressions per vehicle id (docs/design.md §5).
 
 One allocator serves one vehicle id; many run side by side under one router::
 
@@ -77,3 +77,8 @@ def config(vehicle_id: str) -> str:
 def all_keys(vehicle_id: str) -> dict[str, str]:
     """Every key of one vehicle, by name (for logs and ``--help`` texts)."""
     return {f.__name__: f(vehicle_id) for f in (demand, failure, surfaces, status, alive_allocator, alive_sim, config)}
+
+
+def recording_id(run_id: int) -> str:
+    """The Rerun recording both processes of one run log into (the simulator's and the daemon's telemetry)."""
+    return f"mpca-run-{run_id}"

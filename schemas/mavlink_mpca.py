@@ -379,7 +379,7 @@ enums["MPCA_METHOD"].bitmask = False
 MPCA_METHOD_MPCA = 1
 enums["MPCA_METHOD"][1] = EnumEntry("MPCA_METHOD_MPCA", """Model-predictive dynamic control allocation.""")
 MPCA_METHOD_MOIC = 2
-enums["MPCA_METHOD"][2] = EnumEntry("MPCA_METHOD_MOIC", """Static allocation (minimum-norm optimal input, the fallback).""")
+enums["MPCA_METHOD"][2] = EnumEntry("MPCA_METHOD_MOIC", """Static allocation by mixed optimisation (MOIC, a 1-norm LP: the fallback).""")
 MPCA_METHOD_HOLD = 3
 enums["MPCA_METHOD"][3] = EnumEntry("MPCA_METHOD_HOLD", """Last good command held.""")
 MPCA_METHOD_PINV = 4
@@ -17713,7 +17713,7 @@ class MAVLink(object):
         method                    : Method that produced the command. (type:uint8_t, values:MPCA_METHOD)
         status_flags              : Status flags. (type:uint16_t, values:MPCA_STATUS_FLAGS)
         iterations                : Solver iterations (0 for non-iterative methods). (type:uint16_t)
-        compute_time_us           : Time from the demand's arrival to publication of this command. [us] (type:uint32_t)
+        compute_time_us           : Time from the demand's arrival to the allocator's answer (before it is encoded and published). [us] (type:uint32_t)
 
         """
         return MAVLink_mpca_surface_commands_message(time_usec, run_id, sequence, surface_count, command, unallocated, saturation, method, status_flags, iterations, compute_time_us)
@@ -17732,7 +17732,7 @@ class MAVLink(object):
         method                    : Method that produced the command. (type:uint8_t, values:MPCA_METHOD)
         status_flags              : Status flags. (type:uint16_t, values:MPCA_STATUS_FLAGS)
         iterations                : Solver iterations (0 for non-iterative methods). (type:uint16_t)
-        compute_time_us           : Time from the demand's arrival to publication of this command. [us] (type:uint32_t)
+        compute_time_us           : Time from the demand's arrival to the allocator's answer (before it is encoded and published). [us] (type:uint32_t)
 
         """
         self.send(self.mpca_surface_commands_encode(time_usec, run_id, sequence, surface_count, command, unallocated, saturation, method, status_flags, iterations, compute_time_us), force_mavlink1=force_mavlink1)

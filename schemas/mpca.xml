@@ -1,6 +1,6 @@
 <?xml version="1.0"?>
 <!--
-  MPCA allocator wire schema (DESIGN.md §5): a MAVLink 2 dialect on top of common.xml.
+  MPCA allocator wire schema (docs/design.md §5): a MAVLink 2 dialect on top of common.xml.
 
   Message ids: private block 53000 - 53009 (six used, 53006 - 53009 reserved). Clear of common.xml
   (0 - 12999 in the vendored copy) and of every public dialect's allocated range (see tests/test_wire_schema.py).
@@ -8,13 +8,13 @@
 
   common.xml, standard.xml and minimal.xml beside this file are vendored unchanged from pymavlink 2.4.50
   (dialects/v20), so the codec does not change when pymavlink's own copy does.
-  Regenerate the codec with: python -m schemas.generate
+  Regenerate the codec with: python -m mpca.schemas.generate
 -->
 <mavlink>
   <include>common.xml</include>
   <enums>
     <enum name="MPCA_FAILURE_KIND">
-      <description>Kind of a control-surface failure (same values as service.allocation.types.FailureKind).</description>
+      <description>Kind of a control-surface failure (same values as mpca.schemas.contract.FailureKind).</description>
       <entry value="0" name="MPCA_FAILURE_KIND_NONE">
         <description>Healthy: clears an earlier failure of this surface.</description>
       </entry>
@@ -34,7 +34,7 @@
         <description>Model-predictive dynamic control allocation.</description>
       </entry>
       <entry value="2" name="MPCA_METHOD_MOIC">
-        <description>Static allocation (minimum-norm optimal input, the fallback).</description>
+        <description>Static allocation by mixed optimisation (MOIC, a 1-norm LP: the fallback).</description>
       </entry>
       <entry value="3" name="MPCA_METHOD_HOLD">
         <description>Last good command held.</description>
@@ -160,7 +160,7 @@
       <field type="uint8_t" name="method" enum="MPCA_METHOD">Method that produced the command.</field>
       <field type="uint16_t" name="status_flags" enum="MPCA_STATUS_FLAGS" display="bitmask">Status flags.</field>
       <field type="uint16_t" name="iterations">Solver iterations (0 for non-iterative methods).</field>
-      <field type="uint32_t" name="compute_time_us" units="us">Time from the demand's arrival to publication of this command.</field>
+      <field type="uint32_t" name="compute_time_us" units="us">Time from the demand's arrival to the allocator's answer (before it is encoded and published).</field>
     </message>
     <message id="53005" name="MPCA_ALLOCATOR_STATUS">
       <description>Allocator health, at 5 Hz. Counters are cumulative since the allocator started; received = answered + rejected.</description>

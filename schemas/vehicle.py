@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_VEHICLE = Path(__file__).resolve().parent.parent / "schemas" / "vehicles" / "x40a.toml"
-MAX_SURFACES = 8  # the wire carries at most eight surfaces (DESIGN.md §5)
+from .contract import MAX_SURFACES
+
+DEFAULT_VEHICLE = Path(__file__).resolve().parent / "vehicles" / "x40a.toml"
 SURFACE_GROUPS = ("wing", "tail", "body")  # the W, T, B columns of the paper's tables
 
 
@@ -39,6 +40,13 @@ class Surface:
     cm_per_rad: float
     cn_per_rad: float
     cm_quadratic_per_rad2: float
+
+
+def _surface_column(field: str) -> cached_property:
+    """A cached (m,) array of one field of every surface, in the vehicle's order."""
+    column = cached_property(lambda self: self._column(field))
+    column.__doc__ = f"``{field}`` of every surface, (m,)"
+    return column
 
 
 @dataclass(frozen=True)
@@ -69,29 +77,13 @@ class Vehicle:
         column.flags.writeable = False  # cached: shared by every caller
         return column
 
-    @cached_property
-    def lower_rad(self) -> np.ndarray:
-        return self._column("min_rad")
-
-    @cached_property
-    def upper_rad(self) -> np.ndarray:
-        return self._column("max_rad")
-
-    @cached_property
-    def rate_max_rad_s(self) -> np.ndarray:
-        return self._column("rate_max_rad_s")
-
-    @cached_property
-    def preferred_rad(self) -> np.ndarray:
-        return self._column("preferred_rad")
-
-    @cached_property
-    def zeta(self) -> np.ndarray:
-        return self._column("zeta")
-
-    @cached_property
-    def omega_n_rad_s(self) -> np.ndarray:
-        return self._column("omega_n_rad_s")
+    # per-surface columns (m,), read-only and cached
+    lower_rad = _surface_column("min_rad")
+    upper_rad = _surface_column("max_rad")
+    rate_max_rad_s = _surface_column("rate_max_rad_s")
+    preferred_rad = _surface_column("preferred_rad")
+    zeta = _surface_column("zeta")
+    omega_n_rad_s = _surface_column("omega_n_rad_s")
 
     def moment_derivatives(self, dynamic_pressure_pa: float | None = None) -> np.ndarray:
         """∂[L M N]/∂δ in N·m/rad, (3, m): q̄·S·[b·Cl_δ; c̄·Cm_δ; b·Cn_δ]."""

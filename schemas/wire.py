@@ -1,4 +1,4 @@
-"""The one parser and encoder of the wire (DESIGN.md §5, §7), shared by the Zenoh and UDP transports.
+"""The one parser and encoder of the wire (docs/design.md §5, §7), shared by the Zenoh and UDP transports.
 
 Every Zenoh sample and every UDP datagram (a *packet*) carries one or more whole MAVLink 2 frames of the
 ``mpca.xml`` dialect. :func:`parse_packet` turns a packet into messages or raises :class:`WireError` with a
@@ -35,8 +35,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from . import mavlink_mpca as mav
-from .contract import (AXES, MAX_PREVIEW_STEPS, MAX_SURFACES, Demand, Failure, FailureKind, Method, RejectCause,
-                       StatusFlags)
+from .contract import (AXES, MAX_PREVIEW_STEPS, MAX_SURFACES, AllocationResult, Demand, Failure, FailureKind,
+                       Method, RejectCause, SolveStatus, StatusFlags)
 
 # pymavlink's MAV_IGNORE_CRC environment switch would let corrupt frames through: never on this wire.
 mav.MAVLINK_IGNORE_CRC = 0
@@ -367,7 +367,15 @@ class CommandsReport:
     method: Method
     status_flags: StatusFlags = StatusFlags.NONE
     iterations: int = 0
-    compute_time_us: int = 0       # demand arrival to publication
+    compute_time_us: int = 0       # demand arrival to the answer (before encoding and publication)
+
+    def to_result(self, m: int) -> AllocationResult:
+        """The answer as the closed loop takes it from any allocator (the first m surfaces)."""
+        return AllocationResult(command_rad=np.asarray(self.command_rad[:m], dtype=float),
+                                unallocated=np.asarray(self.unallocated, dtype=float),
+                                saturation=np.asarray(self.saturation[:m], dtype=np.uint8),
+                                status=SolveStatus.SOLVED, iterations=self.iterations,
+                                method=Method(self.method).label, compute_time_s=self.compute_time_us * 1e-6)
 
 
 def encode_commands(report: CommandsReport) -> bytes:

@@ -1,19 +1,24 @@
-"""``mpca-allocator``: the allocator daemon for one vehicle over Zenoh (DESIGN.md §5-§8)."""
+"""``mpca-allocator``: the allocator daemon for one vehicle over Zenoh (docs/design.md §5-§8)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import sys
 import threading
 import time
+from dataclasses import replace
+
+from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 
 from .allocation.settings import MPCASettings, TrackingSolver
-from .daemon import AllocatorDaemon, ZenohTransport, config_document
+from .allocator import METHOD_LABELS
+from .daemon import AllocatorDaemon, config_document
 from .mavlink_endpoint import MavlinkEndpoint, load_key
-from .monitor import StepMonitor
-from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
+from .monitor import FallbackChain, StepMonitor
 from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
+from .zenoh_transport import ZenohTransport
 
 
 class SlowedAllocator:
@@ -46,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=MODES, default="peer", help="Zenoh mode (default: %(default)s)")
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="SECONDS",
                    help="client mode: keep trying to reach the router this long (default: %(default)s)")
-    p.add_argument("--method", choices=("mpca", "moic"), default="mpca",
-                   help="primary allocator; MOIC is always the fallback (default: %(default)s)")
+    p.add_argument("--method", choices=METHOD_LABELS, default="mpca",
+                   help="primary allocator; MOIC answers when it fails or overruns half the budget (none when the "
+                        "primary is moic), then the last command is held (default: %(default)s)")
     p.add_argument("--solver", choices=[s.value for s in TrackingSolver], default="osqp",
                    help="back end of MPCA's tracking QP: osqp (ADMM) or lcp (Lemke's method on the LCP of paper "
                         "eq. 21-22); the target QP always runs on OSQP (default: %(default)s)")
@@ -71,75 +77,100 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+class UsageError(Exception):
+    """A setting, file, port or endpoint that cannot be used: one line on stderr, exit code 2."""
+
+
+def _vehicle(args):
+    """The vehicle file, with ``--actuators`` applied."""
     try:
         vehicle = load_vehicle(args.vehicle)
     except VehicleFileError as err:
-        print(f"mpca-allocator: {err}", file=sys.stderr)
-        return 2
-    if args.actuators is not None:
-        try:
-            zeta, wing, tail, body = (float(x) for x in args.actuators.split(","))
-            if min(zeta, wing, tail, body) <= 0:
-                raise ValueError
-        except ValueError:
-            print(f"mpca-allocator: --actuators {args.actuators!r}: expected four positive numbers ZETA,W,T,B",
-                  file=sys.stderr)
-            return 2
-        vehicle = vehicle.with_actuators(zeta, {"wing": wing, "tail": tail, "body": body})
-    if not args.budget_ms > 0:
-        print(f"mpca-allocator: --budget-ms {args.budget_ms}: must be > 0", file=sys.stderr)
-        return 2
+        raise UsageError(str(err)) from None
+    if args.actuators is None:
+        return vehicle
+    try:
+        zeta, wing, tail, body = (float(x) for x in args.actuators.split(","))
+        if min(zeta, wing, tail, body) <= 0:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"--actuators {args.actuators!r}: expected four positive numbers ZETA,W,T,B") from None
+    return vehicle.with_actuators(zeta, {"wing": wing, "tail": tail, "body": body})
+
+
+def _chain(args, vehicle) -> FallbackChain:
+    """``--method`` (and ``--solver``) with MOIC behind it; ``--inject-delay-ms`` slows the first stage."""
+    settings = MPCASettings(tracking_solver=args.solver) if args.method == "mpca" else None
+    chain = FallbackChain.default(vehicle, args.method, settings)
+    if args.inject_delay_ms <= 0:
+        return chain
+    first, *rest = chain.stages
+    return FallbackChain((replace(first, method=SlowedAllocator(first.method, args.inject_delay_ms / 1e3)), *rest))
+
+
+def _transports(args, vehicle, chain, cleanup: contextlib.ExitStack) -> list:
+    """The MAVLink endpoint (``--mavlink``) and the Zenoh transport (unless ``--no-zenoh``), Zenoh first."""
     if args.no_zenoh and args.mavlink is None:
-        print("mpca-allocator: --no-zenoh leaves nothing to serve: give --mavlink udpin:HOST:PORT", file=sys.stderr)
-        return 2
+        raise UsageError("--no-zenoh leaves nothing to serve: give --mavlink udpin:HOST:PORT")
     transports = []
     if args.mavlink is not None:
         try:
             key = None if args.mavlink_key is None else load_key(args.mavlink_key)
             transports.append(MavlinkEndpoint(args.mavlink, vehicle, key))
         except (ValueError, OSError) as err:
-            print(f"mpca-allocator: {err}", file=sys.stderr)
-            return 2
-    listen = args.listen if args.listen is not None else ([] if args.mode == "client" else [DEFAULT_ENDPOINT])
-    settings = MPCASettings(tracking_solver=args.solver)
-    monitor = StepMonitor(vehicle, budget_s=args.budget_ms / 1e3, method=args.method, mpca_settings=settings)
-    if args.inject_delay_ms > 0:
-        monitor.primary = SlowedAllocator(monitor.primary, args.inject_delay_ms / 1e3)
-    session = None
+            raise UsageError(str(err)) from None
     if not args.no_zenoh:
+        listen = args.listen if args.listen is not None else ([] if args.mode == "client" else [DEFAULT_ENDPOINT])
         try:
             session = open_session(args.mode, listen=listen, connect=args.connect,
                                    retry_s=args.connect_timeout if args.mode == "client" else 0.0)
         except Exception as err:   # zenoh raises its own error type for a busy port or a bad endpoint
-            print(f"mpca-allocator: cannot open the Zenoh session ({args.mode}, listen {listen}, "
-                  f"connect {args.connect}): {err}", file=sys.stderr)
-            return 2
-        config = config_document(vehicle, args.id, args.method, args.budget_ms / 1e3, settings)
+            raise UsageError(f"cannot open the Zenoh session ({args.mode}, listen {listen}, "
+                             f"connect {args.connect}): {err}") from None
+        cleanup.callback(session.close)
+        config = config_document(vehicle, args.id, args.method, args.budget_ms / 1e3, chain.primary.settings)
         transports.insert(0, ZenohTransport(session, args.id, config))
+    return transports
+
+
+def _daemon(args, cleanup: contextlib.ExitStack) -> tuple[AllocatorDaemon, list]:
+    if not args.budget_ms > 0:
+        raise UsageError(f"--budget-ms {args.budget_ms}: must be > 0")
+    vehicle = _vehicle(args)
+    chain = _chain(args, vehicle)
+    transports = _transports(args, vehicle, chain, cleanup)
     telemetry = None
     if args.rerun != "off":
         try:
             from .telemetry import DaemonTelemetry
             telemetry = DaemonTelemetry(args.rerun)
         except ValueError as err:
+            raise UsageError(str(err)) from None
+    monitor = StepMonitor(vehicle, chain, budget_s=args.budget_ms / 1e3)
+    return AllocatorDaemon(monitor, telemetry=telemetry), transports
+
+
+def main(argv=None) -> int:
+    """Run the allocator daemon until SIGINT or SIGTERM (``mpca-allocator``; ``--help`` lists the options).
+    ``argv``: the command line without the program name (None: ``sys.argv[1:]``). Returns the exit code: 0 after
+    a clean stop, 2 for a setting, file, port or endpoint that cannot be used (one line on stderr)."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    with contextlib.ExitStack() as cleanup:
+        try:
+            daemon, transports = _daemon(args, cleanup)
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            try:
+                daemon.start(transports)
+            except OSError as err:   # the UDP port is taken, say
+                raise UsageError(f"cannot start: {err}") from None
+        except UsageError as err:
             print(f"mpca-allocator: {err}", file=sys.stderr)
             return 2
-    daemon = AllocatorDaemon(monitor, period_s=settings.dt_s, telemetry=telemetry)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    try:
-        daemon.start(transports)
-    except OSError as err:   # the UDP port is taken, say
-        print(f"mpca-allocator: cannot start: {err}", file=sys.stderr)
-        return 2
-    stop.wait()
-    daemon.stop()
-    if session is not None:
-        session.close()
+        stop.wait()
+        daemon.stop()
     return 0
 
 

@@ -1,4 +1,4 @@
-"""The daemon on MAVLink 2 over UDP, for HIL rigs and ground tools (DESIGN.md §5, issue 5).
+"""The daemon on MAVLink 2 over UDP, for HIL rigs and ground tools (docs/design.md §5).
 
 ``--mavlink udpin:127.0.0.1:14560``: one UDP socket; every datagram carries whole MAVLink 2 frames of the
 project's dialect (which includes common.xml) and goes through the same parser and step path as Zenoh.
@@ -187,7 +187,7 @@ class MavlinkEndpoint:
         except wire.WireError as err:   # garbage on the only input there is: counted as a rejected demand
             cause = RejectCause(int(err.cause))
             self.daemon.submit_call(lambda: server.monitor.reject(cause, is_demand=True))
-            server._log.warning(f"mavlink:{cause.name}", f"datagram from {peer} rejected ({cause.name}): {err}")
+            server.log.warning(f"mavlink:{cause.name}", f"datagram from {peer} rejected ({cause.name}): {err}")
             return
         if kind == wire.PacketKind.DEMAND:
             try:
@@ -201,7 +201,7 @@ class MavlinkEndpoint:
             if self._signature_refused(data):
                 self.refused_unsigned += 1
                 self.daemon.submit_call(lambda: server.monitor.reject(RejectCause.OTHER, is_demand=False))
-                server._log.warning("mavlink:unsigned", f"unsigned or badly signed command from {peer} refused")
+                server.log.warning("mavlink:unsigned", f"unsigned or badly signed command from {peer} refused")
                 for message in messages:
                     if message.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG:
                         self._ack(message, mav.MAV_RESULT_DENIED, peer)

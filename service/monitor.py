@@ -1,17 +1,19 @@
-"""The deadline-monitored allocation step (DESIGN.md §6, §7): MPCA → MOIC → hold, counted and flagged.
+"""The deadline-monitored allocation step (``docs/design.md`` §6, §7): a fallback chain, counted and flagged.
 
-A :class:`StepMonitor` owns the primary allocator (MPCA) and the fallback (MOIC) for one vehicle and runs a
-short fixed pipeline per demand, like PX4's allocator module:
+A :class:`StepMonitor` runs a short fixed pipeline per demand, like PX4's allocator module:
 
-1. sequence check: a number that goes backwards within one run is rejected (a new run restarts numbering);
-2. primary, with OSQP's time limit set inside its share of the budget (real time only);
-3. fallback when the primary fails or overruns its share; hold the last command when both fail;
-4. flags (FALLBACK, DEADLINE_MISS, INPUT_REJECTED, ...) and counters; the time from arrival to the
+1. the demand is checked as the public API checks it (``mpca.service.allocator.check_demand``), and a sequence
+   number that goes backwards within one run is rejected (a new run restarts numbering);
+2. the stages of the :class:`FallbackChain` run in order, each with its solvers' time limit set inside its
+   share of the budget (real time only): the first stage whose answer is usable, finite and ready within its
+   share is sent; the last stage's usable answer is sent whenever it comes; when none is, the last command is
+   held (method HOLD);
+3. flags (FALLBACK, DEADLINE_MISS, SOLVER_INACCURATE, ...) and counters; the time from arrival to the
    command's return is the step's compute time.
 
-In lockstep the primary is never abandoned for time (the simulator waits, and deterministic numbers matter
-more than the wall clock): overruns are still counted as deadline misses. The clock is injected so that the
-monitor itself stays testable; it does no I/O.
+The default chain is MPCA (half the budget) → MOIC → hold. In lockstep no stage is abandoned for time (the
+simulator waits, and deterministic numbers matter more than the wall clock): overruns are still counted as
+deadline misses. The clock is injected so that the monitor itself stays testable; it does no I/O.
 """
 from __future__ import annotations
 
@@ -20,16 +22,49 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mpca.schemas.contract import Method, RejectCause, StatusFlags
+from mpca.schemas.contract import (SAMPLE_PERIOD_S, USABLE, AllocationResult, Demand, Failure, FailureKind, Method,
+                                   RejectCause, SolveStatus, StatusFlags)
 
-from .allocation.moic import MOIC
-from .allocation.mpca import MPCA
-from .allocation.settings import MOICSettings, MPCASettings
-from mpca.schemas.contract import USABLE, AllocationResult, Demand, Failure, FailureKind, SolveStatus
+from .allocation.method import AllocationMethod
+from .allocator import DemandError, build_method, check_demand
 
-PRIMARY_SHARE = 0.5       # of the budget the primary may use before the fallback must answer instead
-OSQP_LIMIT_MARGIN = 0.8   # OSQP's own time limit: this fraction of the primary's share (its setup and checks)
-STALE_PERIODS = 5         # no demand for this many periods: hold and flag STALE (DESIGN.md §6)
+PRIMARY_SHARE = 0.5       # of the budget the first stage may use before the next must answer instead
+SOLVER_LIMIT_MARGIN = 0.8  # the solvers' own time limit: this fraction of the stage's share (set-up and checks)
+STALE_PERIODS = 5         # no demand for this many periods: hold and flag STALE
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One link of the fallback chain: a method, and the fraction of the budget (from the demand's arrival)
+    by which its answer must be ready to be used. The last stage's answer is used whenever it comes."""
+
+    method: AllocationMethod
+    share: float = 1.0
+
+    @property
+    def label(self) -> Method:
+        return Method.from_name(self.method.method)
+
+
+@dataclass(frozen=True)
+class FallbackChain:
+    """The stages in order of preference; HOLD (the last command) follows the last one."""
+
+    stages: tuple[Stage, ...]
+
+    @classmethod
+    def default(cls, vehicle, primary: str = "mpca", settings=None, fallback: str | None = "moic",
+                fallback_settings=None) -> "FallbackChain":
+        """``primary`` with ``PRIMARY_SHARE`` of the budget, then ``fallback`` (None, or the primary's own name:
+        none), then hold. ``settings``: the primary's settings (dataclass, mapping or None)."""
+        first = build_method(vehicle, primary, settings)
+        if fallback is None or fallback == first.method:
+            return cls((Stage(first, 1.0),))
+        return cls((Stage(first, PRIMARY_SHARE), Stage(build_method(vehicle, fallback, fallback_settings), 1.0)))
+
+    @property
+    def primary(self) -> AllocationMethod:
+        return self.stages[0].method
 
 
 @dataclass
@@ -44,7 +79,6 @@ class Counters:
     deadline_misses: int = 0
     fallbacks: int = 0
     stale_holds: int = 0
-    failures_received: int = 0
 
 
 @dataclass(frozen=True)
@@ -64,18 +98,12 @@ class StepOutcome:
 
 
 class StepMonitor:
-    """MPCA with MOIC and hold behind it, for one vehicle, inside a time budget per step."""
+    """A fallback chain for one vehicle, inside a time budget per step."""
 
-    def __init__(self, vehicle, budget_s: float = 0.02, method: str = "mpca",
-                 mpca_settings: MPCASettings = MPCASettings(), moic_settings: MOICSettings = MOICSettings(),
-                 clock=time.perf_counter, primary=None):
+    def __init__(self, vehicle, chain: FallbackChain | None = None, budget_s: float = SAMPLE_PERIOD_S,
+                 clock=time.perf_counter):
         self.vehicle, self.budget_s, self.clock = vehicle, budget_s, clock
-        self.primary_method = Method.MPCA if method == "mpca" else Method.MOIC
-        self.fallback = MOIC(vehicle, moic_settings, dt_s=mpca_settings.dt_s)
-        if primary is not None:
-            self.primary = primary
-        else:
-            self.primary = MPCA(vehicle, mpca_settings) if method == "mpca" else self.fallback
+        self.chain = FallbackChain.default(vehicle) if chain is None else chain
         self.counters = Counters()
         self.run_id: int | None = None
         self.last_sequence: int | None = None
@@ -84,6 +112,11 @@ class StepMonitor:
         self._fresh = False
         self.last_time_usec = 0
         self.compute_times_s: list[float] = []   # recent steps, for p50/p99 in the status
+        self.rejection: tuple[RejectCause, str] | None = None   # why the last refused demand was refused
+
+    @property
+    def primary_method(self) -> Method:
+        return self.chain.stages[0].label
 
     # -- inputs that are not demands ----------------------------------------------------------------
     def reject(self, cause: RejectCause, is_demand: bool) -> None:
@@ -94,54 +127,36 @@ class StepMonitor:
             self.counters.rejected += 1
 
     def set_failure(self, failure: Failure) -> None:
-        """A failure report (already validated against the vehicle): both allocators reconfigure."""
-        self.counters.failures_received += 1
-        self.primary.set_failure(failure)
-        if self.fallback is not self.primary:
-            self.fallback.set_failure(failure)
+        """A failure report (already validated against the vehicle): every stage reconfigures."""
+        for stage in self.chain.stages:
+            stage.method.set_failure(failure)
         bit = 1 << failure.surface
         self.failure_mask = self.failure_mask & ~bit if failure.kind == FailureKind.NONE else self.failure_mask | bit
 
     # -- the step -----------------------------------------------------------------------------------
     def _new_run(self, run_id: int) -> None:
         self.run_id, self.last_sequence = run_id, None
-        if not self._fresh:   # allocators just reset and prepared (warm_up) need no second reset
-            self.primary.reset()
-            if self.fallback is not self.primary:
-                self.fallback.reset()
+        if not self._fresh:   # methods just reset and prepared (warm_up) need no second reset
+            for stage in self.chain.stages:
+                stage.method.reset()
         self._fresh = False
         self.last_command = self.vehicle.preferred_rad.copy()
 
     def step(self, demand: Demand, run_id: int, sequence: int, arrival_s: float, lockstep: bool = False,
              new_run: bool = False, time_usec: int = 0) -> StepOutcome | None:
-        """Allocate one checked demand; None (and counted) when its sequence number goes backwards."""
-        c = self.counters
-        c.received += 1
+        """Allocate one demand; None (and counted by cause) when it does not fit the vehicle
+        (:class:`~mpca.service.allocator.DemandError`) or its sequence number goes backwards."""
+        try:
+            demand = check_demand(demand, self.vehicle.m)
+        except DemandError as err:
+            return self._refuse(err.cause, str(err))
         if new_run or run_id != self.run_id:
             self._new_run(run_id)
         elif self.last_sequence is not None and sequence <= self.last_sequence:
-            c.received -= 1
-            self.reject(RejectCause.SEQUENCE_BACKWARDS, is_demand=True)
-            return None
+            return self._refuse(RejectCause.SEQUENCE_BACKWARDS, f"sequence {sequence} after {self.last_sequence}")
+        self.counters.received += 1
         self.last_sequence = sequence
-
-        flags, method = StatusFlags.NONE, self.primary_method
-        share_s = PRIMARY_SHARE * self.budget_s
-        if isinstance(self.primary, MPCA):   # each of its two QPs gets half of the share, less a margin
-            self.primary.set_time_limit(None if lockstep else 0.5 * OSQP_LIMIT_MARGIN * share_s)
-        result = self.primary.step(demand)
-        overran = not lockstep and self.clock() - arrival_s > share_s
-        if result.status not in USABLE or overran:
-            if self.primary is not self.fallback:
-                c.fallbacks += 1
-                flags |= StatusFlags.FALLBACK
-                self.fallback.reset(self.last_command)
-                result, method = self.fallback.step(demand), Method.MOIC
-            if result.status not in USABLE:
-                result = self._hold(demand)
-                method = Method.HOLD
-        elif self.primary is not self.fallback:
-            self.fallback.reset(result.command_rad)   # the fallback's rate box starts from what was sent
+        result, method, flags = self._run_chain(demand, arrival_s, lockstep)
         if result.status == SolveStatus.INACCURATE:
             flags |= StatusFlags.SOLVER_INACCURATE
         if np.any(result.saturation):
@@ -151,26 +166,56 @@ class StepMonitor:
         self.last_command = result.command_rad
         elapsed = self.clock() - arrival_s
         if elapsed > self.budget_s:
-            c.deadline_misses += 1
+            self.counters.deadline_misses += 1
             flags |= StatusFlags.DEADLINE_MISS
-        c.steps += 1
-        c.answered += 1
+        self.counters.steps += 1
+        self.counters.answered += 1
         self._remember(elapsed)
         self.last_time_usec = time_usec
         return StepOutcome(run_id, sequence, time_usec, result.command_rad, result.unallocated, result.saturation,
                            method, flags, result.iterations, elapsed)
 
+    def _refuse(self, cause: RejectCause, reason: str) -> None:
+        self.reject(cause, is_demand=True)
+        self.rejection = (cause, reason)
+
+    def _run_chain(self, demand: Demand, arrival_s: float, lockstep: bool):
+        """(result, method, flags): the first stage's usable answer in time, else the next's, else HOLD. Every
+        stage that did not answer follows the command that is sent."""
+        stages, flags = self.chain.stages, StatusFlags.NONE
+        answered = None
+        for index, stage in enumerate(stages):
+            if index:
+                self.counters.fallbacks += 1
+                flags |= StatusFlags.FALLBACK
+            last = index == len(stages) - 1
+            share_s = stage.share * self.budget_s
+            stage.method.set_time_limit(None if lockstep or last else SOLVER_LIMIT_MARGIN * share_s)
+            result = stage.method.step(demand)
+            usable = result.status in USABLE and bool(np.all(np.isfinite(result.command_rad)))
+            if usable and (last or lockstep or self.clock() - arrival_s <= share_s):
+                answered = stage
+                break
+        if answered is None:
+            result, method = self._hold(demand), Method.HOLD
+        else:
+            method = answered.label
+        for stage in stages:
+            if stage is not answered:
+                stage.method.follow(result.command_rad)
+        return result, method, flags
+
     def warm_up(self) -> None:
-        """One step of each allocator on the vehicle's own trim demand, then a clean slate: the first real
-        demand then finds the code paths, caches and libraries warm (the first ever step costs ~5 ms more)."""
+        """One step of each stage on the vehicle's own trim demand, then a clean slate with the solvers set up:
+        the first real demand finds the code paths, caches and libraries warm (the first ever step costs ~5 ms
+        more)."""
         g = self.vehicle.effectiveness()
         demand = Demand(y_des=g @ self.vehicle.preferred_rad, effectiveness=g)
-        self.primary.step(demand)
-        if self.fallback is not self.primary:
-            self.fallback.step(demand)
+        for stage in self.chain.stages:
+            stage.method.step(demand)
         self._new_run(0)
-        if hasattr(self.primary, "prepare"):
-            self.primary.prepare()
+        for stage in self.chain.stages:
+            stage.method.prepare()
         self.run_id, self._fresh = None, True
         self.counters = Counters()
 
@@ -178,14 +223,14 @@ class StepMonitor:
         g = demand.effectiveness
         return AllocationResult(command_rad=self.last_command.copy(), unallocated=demand.y_des - g @ self.last_command,
                                 saturation=np.zeros(self.vehicle.m, dtype=np.uint8), status=SolveStatus.SOLVED,
-                                iterations=0, method="hold")
+                                iterations=0, method=Method.HOLD.label)
 
     def stale(self, now_s: float) -> StepOutcome:
         """No demand for STALE_PERIODS periods: hold the last command, flagged STALE."""
         self.counters.stale_holds += 1
         return StepOutcome(self.run_id or 0, self.last_sequence or 0, self.last_time_usec, self.last_command.copy(),
-                           np.zeros(3),
-                           np.zeros(self.vehicle.m, dtype=np.uint8), Method.HOLD, StatusFlags.STALE, 0, 0.0)
+                           np.zeros(3), np.zeros(self.vehicle.m, dtype=np.uint8), Method.HOLD, StatusFlags.STALE, 0,
+                           0.0)
 
     def _remember(self, elapsed_s: float) -> None:
         self.compute_times_s.append(elapsed_s)

@@ -1,4 +1,4 @@
-"""The daemon's own side in Rerun (``mpca-allocator --rerun connect=URL|save=FILE``), issue 6.
+"""The daemon's own side in Rerun (``mpca-allocator --rerun connect=URL|save=FILE``).
 
 Per answered demand, after its command is out: the demand y_des(k) and the preview step it must meet,
 r_{k+1}, against the target's output one step ahead y^r_1 = G·δ^r_1 (MPCA's target calculation, eq. 11-13),
@@ -18,15 +18,12 @@ import time
 
 import numpy as np
 
+from mpca.schemas.keys import recording_id
+
 APPLICATION_ID = "mpca_sim"          # the simulator's: one application, so the viewer merges both
 FLUSH_PERIOD_S = 0.2
 AXES = ("p", "q", "r")
 _DEG = 180.0 / math.pi
-
-
-def recording_id(run_id: int) -> str:
-    """The recording both processes of one run log into."""
-    return f"mpca-run-{run_id}"
 
 
 class DaemonTelemetry:

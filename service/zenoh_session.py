@@ -1,4 +1,4 @@
-"""Zenoh sessions as this project opens them: explicit endpoints, no scouting (DESIGN.md §8).
+"""Zenoh sessions as this project opens them: explicit endpoints, no scouting (docs/design.md §8).
 
 Zenoh's defaults listen on every interface and scout by multicast; here multicast and gossip scouting are
 always off and every endpoint is given explicitly (loopback by default), for the daemon, the simulator,

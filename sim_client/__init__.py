@@ -1,4 +1,4 @@
-"""The simulator side (DESIGN.md §2-§3): truth models, flight controller, predictor, scenarios and closed loop.
+"""The simulator side (docs/design.md §2-§3): truth models, flight controller, predictor, scenarios and closed loop.
 
 Modules: ``command`` (rate command), ``actuators`` (truth actuators, Fig. 3), ``aero`` (truth aerodynamics and
 identification, eq. 1-4), ``rigid_body`` (eq. 1 with α, β kinematics, RK4), ``controller`` (model-reference

@@ -1,4 +1,4 @@
-"""Truth actuators: constrained second-order surfaces (paper Fig. 3, §III.A eq. 6; DESIGN.md §3).
+"""Truth actuators: constrained second-order surfaces (paper Fig. 3, §III.A eq. 6; docs/design.md §3).
 
 Per surface i, with the command held over the control step (zero-order hold)::
 
@@ -11,7 +11,7 @@ trapezoid of the old and clipped rates), and a position beyond a limit is held a
 zeroed. The whole step is first computed in one vectorised shot over surfaces and substeps; only the surfaces
 whose linear trajectory would cross a limit are re-integrated substep by substep with the saturations.
 
-Failures (paper §I, §IV.B; FailureKind of service/allocation/types.py):
+Failures (paper §I, §IV.B; FailureKind of schemas/contract.py):
 LOCKED stays exactly at its position from the failure on (rate 0); LOSS moves normally (the loss is in the aero);
 FLOATING ignores the command and tracks −α (clipped to its limits) with its own second-order lag.
 
@@ -25,7 +25,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from mpca.schemas.contract import Failure, FailureKind
+from mpca.schemas.contract import SAMPLE_PERIOD_S, Failure, FailureKind
 from mpca.schemas.vehicle import Vehicle
 
 _TOL = 1e-12
@@ -34,7 +34,7 @@ _TOL = 1e-12
 class TruthActuators:
     """The m truth actuators of a vehicle; state x = [δ (m); δ̇ (m)] in rad and rad/s."""
 
-    def __init__(self, vehicle: Vehicle, ts: float = 0.02, substeps: int = 20, ideal: bool = False):
+    def __init__(self, vehicle: Vehicle, ts: float = SAMPLE_PERIOD_S, substeps: int = 20, ideal: bool = False):
         if substeps < 1:
             raise ValueError(f"substeps = {substeps!r}: must be ≥ 1")
         self.m = vehicle.m

@@ -1,4 +1,4 @@
-"""Truth aerodynamics and the on-line identification stand-in (paper eq. 1-4, §II; DESIGN.md §3).
+"""Truth aerodynamics and the on-line identification stand-in (paper eq. 1-4, §II; docs/design.md §3).
 
 Moments about the body axes, N·m, at the vehicle's flight condition (q̄, V held; S, b, c̄ from the vehicle):
 
@@ -84,13 +84,18 @@ class TruthAero:
         self.y_beta = qs * a["cy_beta"] / (v.mass_kg * V)
 
     # ---- surfaces (G_δ) ------------------------------------------------------------------------------------
-    def truth_moment(self, delta: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
-        """G_δ(δ) in N·m, (..., 3) for δ of shape (..., m); ``scale`` = per-surface LOSS factor s (m,)."""
+    def _deflection_terms(self, delta, scale: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(the saturating linear term f·tanh(δ/f), the pitch-quadratic term), each scaled by LOSS factors."""
         delta = np.asarray(delta, dtype=float)
         lin = self.falloff * np.tanh(delta / self.falloff)
         quad = self.pitch_quadratic * delta * delta
         if scale is not None:
             lin, quad = lin * scale, quad * scale
+        return lin, quad
+
+    def truth_moment(self, delta: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
+        """G_δ(δ) in N·m, (..., 3) for δ of shape (..., m); ``scale`` = per-surface LOSS factor s (m,)."""
+        lin, quad = self._deflection_terms(delta, scale)
         out = lin @ self.moment_derivatives.T
         out[..., 1] += quad.sum(axis=-1)
         return out
@@ -105,11 +110,7 @@ class TruthAero:
 
     def control_accel(self, delta: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
         """g(δ) = I⁻¹ G_δ(δ) in rad/s² (eq. 1), (..., 3) for δ of shape (..., m)."""
-        delta = np.asarray(delta, dtype=float)
-        lin = self.falloff * np.tanh(delta / self.falloff)
-        quad = self.pitch_quadratic * delta * delta
-        if scale is not None:
-            lin, quad = lin * scale, quad * scale
+        lin, quad = self._deflection_terms(delta, scale)
         return lin @ self._accel_lin.T + quad.sum(axis=-1)[..., None] * self._accel_pitch_col
 
     def control_accel_jacobian(self, delta: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:

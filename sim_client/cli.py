@@ -23,6 +23,7 @@ running ``mpca-allocator`` (zenoh, mavlink).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -30,12 +31,13 @@ import threading
 import time
 from pathlib import Path
 
+from mpca.schemas.contract import SAMPLE_PERIOD_S
 from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError
+from mpca.service.allocation.settings import MPCASettings, TrackingSolver
 from mpca.service.zenoh_session import DEFAULT_ENDPOINT
 from mpca.sim_client.report import CaseReport, deg, load_base_vehicle, run_case
+from mpca.sim_client.rerun_sink import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
 from mpca.sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
-from mpca.service.allocation.settings import MPCASettings, TrackingSolver
-from mpca.sim_client.telemetry import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
 
 PROG = "mpca-sim"
 
@@ -183,49 +185,42 @@ def format_summary(rep: CaseReport) -> str:
         if p_ or r_:
             sat.append(f"{name} {100 * p_ / max(1, m.steps):.0f}% pos/{100 * r_ / max(1, m.steps):.0f}% rate")
     lines.append("saturation  " + ("; ".join(sat) + " of steps" if sat else "none"))
-    speed = (m.steps * 0.02) / rep.wall_s if rep.wall_s > 0 else math.inf
+    speed = (m.steps * SAMPLE_PERIOD_S) / rep.wall_s if rep.wall_s > 0 else math.inf
     lines.append(f"wall        {rep.wall_s:.2f} s for {m.steps} steps ({speed:.1f}x real time)")
     return "\n".join(lines)
 
 
-def _zenoh_link(args, base, scenario):
-    """(session, ZenohLink) to the allocator, which must be alive and model this run's actuators."""
-    from mpca.service.zenoh_session import open_session
+def _connect(args, base, scenario, cleanup: contextlib.ExitStack):
+    """The transport link ``--allocator`` names (None in-process); ``cleanup`` closes it (and its session)."""
     from mpca.sim_client.loop import scenario_vehicle
-    from mpca.sim_client.zenoh_link import ZenohLink
-    try:
-        session = open_session(args.zenoh_mode, connect=[args.connect], retry_s=args.wait_allocator)
-    except Exception as err:   # zenoh's own error type: a bad endpoint
-        raise UsageError(f"cannot open a Zenoh session to {args.connect}: {err}") from None
-    link = ZenohLink(session, scenario_vehicle(scenario, base), args.id, clock=args.clock)
+    vehicle = scenario_vehicle(scenario, base)
+    if args.allocator == "zenoh":
+        from mpca.service.zenoh_session import open_session
+        from mpca.sim_client.zenoh_link import ZenohLink
+        try:
+            session = open_session(args.zenoh_mode, connect=[args.connect], retry_s=args.wait_allocator)
+        except Exception as err:   # zenoh's own error type: a bad endpoint
+            raise UsageError(f"cannot open a Zenoh session to {args.connect}: {err}") from None
+        cleanup.callback(session.close)
+        link = ZenohLink(session, vehicle, args.id, clock=args.clock)
+        where, hint = f"{args.id!r} alive at {args.connect}", f"mpca-allocator --id {args.id}"
+    elif args.allocator == "mavlink":
+        from mpca.sim_client.mavlink_link import MavlinkLink
+        try:
+            link = MavlinkLink(vehicle, args.mavlink, clock=args.clock)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        where, hint = f"answered at {args.mavlink}", "mpca-allocator --mavlink udpin:..."
+    else:
+        return None
+    cleanup.callback(link.close)
     if not link.wait_for_allocator(args.wait_allocator):
-        link.close()
-        session.close()
-        raise UsageError(f"no allocator {args.id!r} alive at {args.connect} after {args.wait_allocator:g} s "
-                         f"(start one: mpca-allocator --id {args.id})")
-    mismatch = link.model_mismatch()
+        raise UsageError(f"no allocator {where} after {args.wait_allocator:g} s (start one: {hint})")
+    mismatch = link.model_mismatch() if args.allocator == "zenoh" else None
     if mismatch is not None:
-        link.close()
-        session.close()
-        v = scenario_vehicle(scenario, base)
-        groups = {s.group: s.omega_n_rad_s for s in v.surfaces}
-        raise UsageError(f"{mismatch} (start it with --actuators {v.surfaces[0].zeta:g},{groups['wing']:g},"
+        groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
+        raise UsageError(f"{mismatch} (start it with --actuators {vehicle.surfaces[0].zeta:g},{groups['wing']:g},"
                          f"{groups['tail']:g},{groups['body']:g})")
-    return session, link
-
-
-def _mavlink_link(args, base, scenario):
-    """A MavlinkLink to the allocator at ``--mavlink``, which must answer within ``--wait-allocator``."""
-    from mpca.sim_client.loop import scenario_vehicle
-    from mpca.sim_client.mavlink_link import MavlinkLink
-    try:
-        link = MavlinkLink(scenario_vehicle(scenario, base), args.mavlink, clock=args.clock)
-    except ValueError as err:
-        raise UsageError(str(err)) from None
-    if not link.wait_for_allocator(args.wait_allocator):
-        link.close()
-        raise UsageError(f"no allocator answered at {args.mavlink} after {args.wait_allocator:g} s "
-                         f"(start one: mpca-allocator --mavlink udpin:...)")
     return link
 
 
@@ -240,24 +235,23 @@ def format_link(link) -> str:
             f"allocator fallbacks {s.fallbacks}, deadline misses {s.deadline_misses}")
 
 
-def _load(args) -> tuple:
+def _read(what: str, path, load):
+    """``load()``, with a file that cannot be read or used turned into one UsageError line."""
     try:
-        base = load_base_vehicle(args.vehicle)
-    except VehicleFileError as err:
-        raise UsageError(f"bad vehicle file: {err}") from None
+        return load()
+    except (VehicleFileError, ScenarioFileError) as err:
+        raise UsageError(f"bad {what} file: {err}") from None
     except OSError as err:
-        raise UsageError(f"cannot read vehicle file {args.vehicle}: {err.strerror or err}") from None
+        raise UsageError(f"cannot read {what} file {path}: {err.strerror or err}") from None
     except UnicodeDecodeError:
-        raise UsageError(f"bad vehicle file: {args.vehicle}: not UTF-8 text") from None
+        raise UsageError(f"bad {what} file: {path}: not UTF-8 text") from None
+
+
+def _load(args) -> tuple:
+    """(base vehicle, scenario) as the arguments name them, checked against each other and ``--duration``."""
+    base = _read("vehicle", args.vehicle, lambda: load_base_vehicle(args.vehicle))
     if args.scenario_file is not None:
-        try:
-            scenario = load_scenario_file(args.scenario_file, base)
-        except ScenarioFileError as err:
-            raise UsageError(f"bad scenario file: {err}") from None
-        except OSError as err:
-            raise UsageError(f"cannot read scenario file {args.scenario_file}: {err.strerror or err}") from None
-        except UnicodeDecodeError:
-            raise UsageError(f"bad scenario file: {args.scenario_file}: not UTF-8 text") from None
+        scenario = _read("scenario", args.scenario_file, lambda: load_scenario_file(args.scenario_file, base))
     else:
         try:
             scenario = get_scenario(args.scenario)
@@ -269,61 +263,48 @@ def _load(args) -> tuple:
                              f"only {base.m} surfaces")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise UsageError(f"--duration {args.duration:g}: must be a positive number of seconds")
-    if args.duration is not None and args.duration < 0.02:
-        raise UsageError(f"--duration {args.duration:g}: shorter than one 0.02 s step")
+    if args.duration is not None and args.duration < SAMPLE_PERIOD_S:
+        raise UsageError(f"--duration {args.duration:g}: shorter than one {SAMPLE_PERIOD_S:g} s step")
+    if args.json is not None and args.json.parent and not args.json.parent.exists():
+        raise UsageError(f"--json {args.json}: directory {args.json.parent} does not exist")
+    if args.solver != "osqp" and args.allocator != "mpca":
+        raise UsageError("--solver applies to --allocator mpca (for the daemon: mpca-allocator --solver)")
     return base, scenario
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Fly one case and print its summary (``mpca-sim``; ``--help`` lists the options). ``argv``: the command
+    line without the program name (None: ``sys.argv[1:]``). Returns the exit code: 0 done (an unstable run
+    included), 2 bad usage or an unusable file, allocator or viewer (one line on stderr), 130 interrupted."""
     try:
         args = build_parser().parse_args(argv)
     except SystemExit as exit_:  # --help (0) or an argparse usage error (2, already printed): return, not raise
         return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
-    try:
-        base, scenario = _load(args)
-        if args.json is not None and args.json.parent and not args.json.parent.exists():
-            raise UsageError(f"--json {args.json}: directory {args.json.parent} does not exist")
-    except UsageError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
-    if args.solver != "osqp" and args.allocator != "mpca":
-        print(f"{PROG}: error: --solver applies to --allocator mpca (for the daemon: mpca-allocator --solver)",
-              file=sys.stderr)
-        return 2
-    session = link = None
-    try:
-        if args.allocator == "zenoh":
-            session, link = _zenoh_link(args, base, scenario)
-        elif args.allocator == "mavlink":
-            link = _mavlink_link(args, base, scenario)
-    except UsageError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        return 2
-    try:
-        telemetry = _open_telemetry(args, base, scenario, link)
-    except UsageError as err:
-        print(f"{PROG}: error: {err}", file=sys.stderr)
-        if link is not None:
-            link.close()
-        if session is not None:
-            session.close()
-        return 2
+    with contextlib.ExitStack() as cleanup:
+        try:
+            base, scenario = _load(args)
+            link = _connect(args, base, scenario, cleanup)
+            telemetry = _open_telemetry(args, base, scenario, link)
+        except UsageError as err:
+            print(f"{PROG}: error: {err}", file=sys.stderr)
+            return 2
+        return _fly(args, base, scenario, link, telemetry)
+
+
+def _fly(args, base, scenario, link, telemetry) -> int:
+    """Run the case, print its summary, close the telemetry, write the JSON; the exit code."""
     bar = ProgressBar(sys.stderr) if (not args.no_progress and sys.stderr.isatty()) else None
     try:
         settings = MPCASettings(tracking_solver=args.solver) if args.allocator == "mpca" else None
         rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar,
                        link=link, telemetry=telemetry, settings=settings)
-    except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
-        if telemetry is not None:
-            _close_telemetry(telemetry, None)
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
-    except Exception:
+    except BaseException as err:
         if telemetry is not None:   # what was logged stays readable (a file gets its footer)
             _close_telemetry(telemetry, None)
-        raise
+        if not isinstance(err, KeyboardInterrupt):
+            raise
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
     finally:
         if bar is not None:
             bar.close()
@@ -331,9 +312,6 @@ def main(argv: list[str] | None = None) -> int:
     telemetry_ok = telemetry is None or _close_telemetry(telemetry, rep.result)
     if link is not None:
         print(format_link(link))
-        link.close()
-    if session is not None:
-        session.close()
     if args.json is not None:
         try:
             args.json.write_text(json.dumps(rep.to_json(), indent=2, allow_nan=False) + "\n")
@@ -353,7 +331,7 @@ def _open_telemetry(args, base, scenario, link=None):
     Over a transport the recording id is the run's, so the daemon's ``--rerun`` joins the same recording."""
     if not args.rerun.enabled:
         return None
-    from mpca.service.telemetry import recording_id
+    from mpca.schemas.keys import recording_id
     from mpca.sim_client.loop import scenario_vehicle
     from mpca.sim_client.telemetry import Telemetry
     try:

@@ -1,4 +1,4 @@
-"""Body-rate command for the approach-and-landing segment (DESIGN.md §3; stands in for the paper's Fig. 4).
+"""Body-rate command for the approach-and-landing segment (docs/design.md §3; stands in for the paper's Fig. 4).
 
 The paper's command data are not public. This one keeps what the paper states: 50 s, pitch motion only,
 pitch-rate doublets and holds within ±5 deg/s, smooth 2 s transitions; roll and yaw rate zero.

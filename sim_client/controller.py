@@ -1,4 +1,4 @@
-"""Model-reference dynamic-inversion flight controller and the demand predictor (paper §II, §III.C; DESIGN.md §3).
+"""Model-reference dynamic-inversion flight controller and the demand predictor (paper §II, §III.C; docs/design.md §3).
 
 Controller, at each step k (T_s = 0.02 s)::
 
@@ -11,10 +11,10 @@ Controller, at each step k (T_s = 0.02 s)::
 The reference model is discretised by forward Euler on the control step (a digital prefilter; pole 1 − K_m T_s =
 0.9 against exp(−0.1) = 0.905 for the exact one). This choice makes the feed-forward ω̇_m(k) exactly the model's
 increment over the step, so a loop that achieves ω̇ = ω̇_des follows ω_m sample for sample, and the predictor below
-(whose step is the same Euler step) reproduces the model exactly. Gains (DESIGN.md §3): K_m = diag(5, 5, 5) rad/s,
+(whose step is the same Euler step) reproduces the model exactly. Gains (docs/design.md §3): K_m = diag(5, 5, 5) rad/s,
 K_p = diag(10, 10, 10), K_i = diag(5, 5, 5), K_d = 0.
 
-Predictor (paper §III.C, with DESIGN.md §3's corrections). θ_k (α, β, q̄, V) and ε_k are held over the horizon;
+Predictor (paper §III.C, with docs/design.md §3's corrections). θ_k (α, β, q̄, V) and ε_k are held over the horizon;
 ω_cmd(k..k+N) is known from the command schedule::
 
     ω̂(k)       = ω_m(k)                                    (the paper prints ω̂(k) = ω(k); see below)
@@ -42,10 +42,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mpca.schemas.contract import HORIZON_STEPS, SAMPLE_PERIOD_S
+
 from mpca.sim_client.aero import TruthAero
 
-TS = 0.02
-HORIZON = 10
 
 
 def _diag(values) -> np.ndarray:
@@ -75,7 +75,7 @@ class ControlOutput:
 class FlightController:
     """Reference model + PID outer loop + dynamic inversion (paper §II, eq. 4). Deterministic; keeps its state."""
 
-    def __init__(self, aero: TruthAero, ts: float = TS, gains: Gains | None = None):
+    def __init__(self, aero: TruthAero, ts: float = SAMPLE_PERIOD_S, gains: Gains | None = None):
         self.aero = aero
         self.ts = float(ts)
         self.gains = gains or Gains()
@@ -104,9 +104,9 @@ class FlightController:
 
 
 class Predictor:
-    """Preview y_des(k+1..k+N) of the demand (paper §III.C with DESIGN.md §3's corrections; module docstring)."""
+    """Preview y_des(k+1..k+N) of the demand (paper §III.C with docs/design.md §3's corrections; module docstring)."""
 
-    def __init__(self, aero: TruthAero, ts: float = TS, k_m: np.ndarray | None = None, horizon: int = HORIZON,
+    def __init__(self, aero: TruthAero, ts: float = SAMPLE_PERIOD_S, k_m: np.ndarray | None = None, horizon: int = HORIZON_STEPS,
                  propagate_flow_angles: bool = False):
         if horizon < 1:
             raise ValueError(f"horizon = {horizon!r}: must be ≥ 1")

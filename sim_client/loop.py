@@ -1,4 +1,4 @@
-"""The closed loop, in-process (DESIGN.md §1-§3): truth vehicle and actuators, controller, predictor, allocator.
+"""The closed loop, in-process (docs/design.md §1-§3): truth vehicle and actuators, controller, predictor, allocator.
 
 At each step k (T_s = 0.02 s, t_k = k T_s):
 
@@ -19,7 +19,7 @@ surfaces are then re-trimmed (minimum-norm change, Gauss-Newton on the truth) so
 equilibrium: the failure happened before the segment, as the paper's shrunk-limits model implies.
 
 Metrics: the error is ω_m − ω (reference-model output minus actual, rad/s), sampled at t_k. The run stops, marked
-unstable, as soon as a body rate leaves ±3 rad/s (DESIGN.md §3) or the state stops being finite.
+unstable, as soon as a body rate leaves ±3 rad/s (docs/design.md §3) or the state stops being finite.
 """
 from __future__ import annotations
 
@@ -30,12 +30,12 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from mpca.schemas.contract import AllocationResult, Demand, Failure, FailureKind
+from mpca.schemas.contract import HORIZON_STEPS, SAMPLE_PERIOD_S, AllocationResult, Demand, Failure, FailureKind
 from mpca.schemas.vehicle import Vehicle
 from mpca.sim_client.actuators import TruthActuators
 from mpca.sim_client.aero import TruthAero, effectiveness_scale
 from mpca.sim_client.command import rate_command
-from mpca.sim_client.controller import HORIZON, TS, FlightController, Gains, Predictor
+from mpca.sim_client.controller import FlightController, Gains, Predictor
 from mpca.sim_client.rigid_body import RigidBody
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 
@@ -184,7 +184,7 @@ def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None =
     if actuator_substeps % (2 * rk4_substeps):
         raise ValueError(f"actuator_substeps = {actuator_substeps}: must be a multiple of 2·rk4_substeps = "
                          f"{2 * rk4_substeps}")
-    ts, N, m = TS, HORIZON, veh.m
+    ts, N, m = SAMPLE_PERIOD_S, HORIZON_STEPS, veh.m
     n = int(round(duration / ts))
     aero = TruthAero(veh)
     body = RigidBody(aero)

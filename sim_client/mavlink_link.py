@@ -14,6 +14,8 @@ from mpca.schemas import wire
 
 from .transport_link import TransportLink
 
+from mpca.schemas.contract import SAMPLE_PERIOD_S
+
 HEARTBEAT_LOSS_S = 3.0      # three missed heartbeats: the allocator is taken for gone
 HELLO_PERIOD_S = 0.5        # our own HEARTBEAT until the allocator has heard us (it answers the last peer)
 
@@ -33,7 +35,7 @@ class MavlinkLink(TransportLink):
     name = "mavlink"
 
     def __init__(self, vehicle, address: str = "udpout:127.0.0.1:14560", clock: str = "lockstep",
-                 period_s: float = 0.02, run_id: int | None = None, signing_key: bytes | None = None):
+                 period_s: float = SAMPLE_PERIOD_S, run_id: int | None = None, signing_key: bytes | None = None):
         super().__init__(vehicle, clock, period_s, run_id)
         self.target = parse_target(address)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

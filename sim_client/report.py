@@ -36,7 +36,7 @@ from typing import Callable
 import numpy as np
 
 from mpca.schemas.contract import AllocationResult, Demand, Failure, Saturation, SolveStatus
-from mpca.service.allocator import Allocator
+from mpca.service.allocator import METHOD_LABELS, Allocator
 from mpca.schemas.vehicle import Vehicle, load_vehicle
 from mpca.sim_client.loop import RunResult, run
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
@@ -44,7 +44,7 @@ from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 __all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
            "native_stdout_to_stderr", "deg", "finite_or_none"]
 
-IN_PROCESS_ALLOCATORS = ("mpca", "moic", "pinv", "wls")  # Allocator methods run in-process (mpca.service.allocator.METHODS)
+IN_PROCESS_ALLOCATORS = METHOD_LABELS   # the methods ``Allocator`` runs in-process
 
 
 def deg(x: float) -> float:
@@ -184,14 +184,28 @@ class CaseReport:
 def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
              predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None,
              link=None, telemetry=None, settings=None) -> CaseReport:
-    """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS),
-    or with ``link`` (an allocator link built for the scenario's vehicle, e.g. over Zenoh) when given.
-    ``telemetry``: a ``mpca.sim_client.telemetry.Telemetry`` (any ``loop.StepObserver``) fed as the run goes; the
-    caller opens and closes it.
+    """Run one case in closed loop and report it (what ``mpca-sim`` and ``tools/reproduce_tables.py`` run).
 
-    ``duration_s`` None: the scenario's own duration. ``base_vehicle`` None: the default vehicle file.
-    ``settings``: the in-process allocator's settings (its settings dataclass or a mapping, as ``Allocator`` takes
-    them; e.g. ``MPCASettings(tracking_solver="lcp")``); None: the defaults.
+    Parameters
+    ----------
+    scenario : the case (``mpca.sim_client.scenarios.get_scenario("T2-6")`` or a scenario file).
+    method : the in-process allocator, one of :data:`IN_PROCESS_ALLOCATORS`; with ``link``, only a label.
+    duration_s : simulated seconds; None: the scenario's own duration.
+    base_vehicle : the vehicle the scenario modifies; None: the default vehicle file.
+    predict_flow_angles : let the predictor propagate α and β along the horizon (the paper holds them).
+    progress : called as ``progress(t_s, duration_s)`` once per simulated second.
+    link : an allocator link built for the scenario's vehicle (Zenoh, MAVLink, the wire link) instead of the
+        in-process allocator.
+    telemetry : a ``mpca.sim_client.telemetry.Telemetry`` (any ``loop.StepObserver``) fed as the run goes; the
+        caller opens and closes it.
+    settings : the in-process allocator's settings (dataclass or mapping, as ``Allocator`` takes them, e.g.
+        ``MPCASettings(tracking_solver="lcp")``); None: the defaults.
+
+    Returns
+    -------
+    CaseReport
+        The run's metrics and arrays (``result``), solver statuses and saturation counts; ``to_json()`` gives
+        the layout of the module docstring.
     """
     if link is None and method not in IN_PROCESS_ALLOCATORS:
         raise ValueError(f"unknown allocator {method!r}; expected one of {IN_PROCESS_ALLOCATORS}")

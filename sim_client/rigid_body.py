@@ -1,4 +1,4 @@
-"""Rigid-body rotational dynamics and flow-angle kinematics, fixed-step RK4 (paper eq. 1, §IV; DESIGN.md §3).
+"""Rigid-body rotational dynamics and flow-angle kinematics, fixed-step RK4 (paper eq. 1, §IV; docs/design.md §3).
 
 State s = [p, q, r, α, β] (rad/s, rad). With g = I⁻¹ G_δ(δ) the control acceleration from the truth aero::
 

@@ -1,9 +1,9 @@
-"""Test scenarios: the paper's Tables 1 and 2 (DESIGN.md §3), custom scenario files, and the paper's own numbers.
+"""Test scenarios: the paper's Tables 1 and 2 (docs/design.md §3), custom scenario files, and the paper's own numbers.
 
 Built-in ids: ``T1-1`` … ``T1-6`` (Table 1, nominal) and ``T2-1`` … ``T2-8`` (Table 2, failures), each with one ζ
 for every actuator and a natural frequency per group (W = wing flaps, T = tails, B = body flap and speed brake).
 T2-1..4: right flap (surface 0) locked at 0 deg; T2-5..8: right tail (surface 2) locked at −1.5 deg (the table's
-reading, DESIGN.md §3).
+reading, docs/design.md §3).
 
 Failure time: the paper does not give one; it models the lock by shrinking the surface's limits for the run, so
 the table scenarios fail at t = 0 and the run starts trimmed with the failed surface already at its lock position
@@ -122,7 +122,7 @@ class PaperResult:
 
     ``None`` with ``moic_unstable`` for Table 2 case 4 (printed "unstable"). Note: in the paper √MSE exceeds the
     max error in every row, so its "MSE" cannot be a plain mean of squared errors of the same signal: use the
-    MOIC/MPCA ratios (DESIGN.md §3), not the values.
+    MOIC/MPCA ratios (docs/design.md §3), not the values.
     """
 
     mpca_max_error: float

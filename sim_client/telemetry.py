@@ -1,19 +1,6 @@
-"""Live telemetry of a closed-loop run in the Rerun viewer (DESIGN.md §1, §8): ``mpca-sim --rerun MODE``.
+"""Live telemetry of a closed-loop run in the Rerun viewer (``docs/design.md`` §1, §8): ``mpca-sim --rerun MODE``.
 
-Modes (:func:`parse_rerun_mode`), as ``--rerun`` takes them:
-
-- ``off`` (the CLI's default): nothing is logged.
-- ``save=FILE``: write a ``.rrd`` recording (open it later with ``rerun FILE``); what tests and the demo use.
-- ``connect`` or ``connect=URL``: stream to a running viewer or server; the URL is Rerun 0.41's form
-  ``rerun+http://HOST:PORT/proxy`` (also ``rerun://``, ``rerun+https://``), default
-  ``rerun+http://127.0.0.1:9876/proxy``. The address is tried first, so a missing viewer is a clear error.
-- ``serve`` or ``serve=PORT``: host a gRPC server on 127.0.0.1 only (default port 9876) that buffers the whole
-  recording; connect a viewer with ``rerun rerun+http://127.0.0.1:PORT/proxy`` (from another machine: through
-  an SSH tunnel). The CLI keeps serving after the run until Ctrl-C.
-- ``spawn`` or ``spawn=PORT``: start the native viewer (the ``rerun`` binary that comes with rerun-sdk) bound to
-  127.0.0.1 and stream to it. It needs that binary and a display (``DISPLAY`` or ``WAYLAND_DISPLAY`` on Linux);
-  without one it is refused with an error rather than started. The viewer's usage analytics are switched off
-  (``rerun analytics disable``) before it starts. The viewer outlives the run.
+Where it goes (``--rerun off|save=FILE|connect[=URL]|serve[=PORT]|spawn[=PORT]``): :mod:`mpca.sim_client.rerun_sink`.
 
 How it is fed: :func:`mpca.sim_client.loop.run` calls :meth:`Telemetry.step` once per step and
 :meth:`Telemetry.failure` at each failure (its ``observer``). ``step`` only copies a dozen small vectors into
@@ -31,128 +18,30 @@ Timelines: ``sim_time`` (duration, s, t_k = k·T_s) and ``step`` (sequence k). E
 from __future__ import annotations
 
 import math
-import os
 import queue
-import shutil
-import socket
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from urllib.parse import urlsplit
 
 import numpy as np
 
 from mpca.service.allocation.effectiveness import FailureSet, apply_failures
-from mpca.schemas.contract import AllocationResult, Failure, FailureKind, SolveStatus
-from mpca.sim_client.controller import TS
-from mpca.sim_client.telemetry_scene import (AXES, FAILED_RGB, HEALTHY_RGB, blueprint, log_static, per_step_paths,
+from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Failure, FailureKind, SolveStatus
+from mpca.sim_client.rerun_sink import (DEFAULT_CONNECT_URL, DEFAULT_PORT, MODES, RerunMode, TelemetryError,
+                                        open_sink, parse_rerun_mode, rerun_executable)
+from mpca.sim_client.telemetry_scene import (AXES, FAILED_RGB, HEALTHY_RGB, blueprint, log_static,
                                         surface_mounts)
 
 __all__ = ["RerunMode", "TelemetryError", "Telemetry", "TelemetryStats", "parse_rerun_mode", "DEFAULT_PORT",
            "DEFAULT_CONNECT_URL", "MODES", "rerun_executable", "integrate_attitude"]
 
-DEFAULT_PORT = 9876
-DEFAULT_CONNECT_URL = f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy"
-MODES = ("off", "save=FILE", "connect[=URL]", "serve[=PORT]", "spawn[=PORT]")
 APPLICATION_ID = "mpca_sim"
-_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 _DEG = 180.0 / math.pi
-
-
-class TelemetryError(ValueError):
-    """A ``--rerun`` mode that cannot be used (bad syntax, a missing directory or viewer, no display)."""
-
-
-@dataclass(frozen=True)
-class RerunMode:
-    """A parsed ``--rerun`` value: ``kind`` is off, save, connect, serve or spawn."""
-
-    kind: str
-    path: Path | None = None      # save
-    url: str | None = None        # connect
-    port: int | None = None       # serve, spawn
-
-    @property
-    def enabled(self) -> bool:
-        return self.kind != "off"
-
-    def __str__(self) -> str:
-        arg = {"save": self.path, "connect": self.url, "serve": self.port, "spawn": self.port}.get(self.kind)
-        return self.kind if arg is None else f"{self.kind}={arg}"
-
-
-def _port(text: str, mode: str) -> int:
-    if not text.isdigit() or not 1 <= int(text) <= 65535:
-        raise TelemetryError(f"--rerun {mode}={text}: the port must be a number in 1..65535")
-    return int(text)
-
-
-def parse_rerun_mode(text: str) -> RerunMode:
-    """Parse ``off | save=FILE | connect[=URL] | serve[=PORT] | spawn[=PORT]``; raise TelemetryError."""
-    kind, sep, arg = text.partition("=")
-    if kind == "off" and not sep:
-        return RerunMode("off")
-    if kind == "save":
-        if not arg:
-            raise TelemetryError("--rerun save needs a file: save=FILE.rrd")
-        return RerunMode("save", path=Path(arg))
-    if kind == "connect":
-        url = arg or DEFAULT_CONNECT_URL
-        parts = urlsplit(url)
-        if parts.scheme not in _SCHEMES or not parts.hostname or parts.path != "/proxy":
-            raise TelemetryError(f"--rerun connect={url}: expected rerun+http://HOST:PORT/proxy "
-                                 f"(scheme rerun, rerun+http or rerun+https; path /proxy)")
-        try:
-            parts.port
-        except ValueError:
-            raise TelemetryError(f"--rerun connect={url}: bad port") from None
-        return RerunMode("connect", url=url)
-    if kind in ("serve", "spawn"):
-        if sep and not arg:
-            raise TelemetryError(f"--rerun {kind}=: give a port or leave out '='")
-        return RerunMode(kind, port=_port(arg, kind) if arg else DEFAULT_PORT)
-    raise TelemetryError(f"--rerun {text}: expected one of {', '.join(MODES)}")
-
-
-def rerun_executable() -> str | None:
-    """The ``rerun`` binary installed with rerun-sdk (inside the ``rerun_cli`` package, so a spawned viewer's
-    pid is the viewer's own, not a launcher's); else the ``rerun`` beside this Python, or on PATH."""
-    try:
-        import rerun_cli
-        packaged = Path(rerun_cli.__file__).with_name("rerun")
-        if packaged.is_file() and os.access(packaged, os.X_OK):
-            return str(packaged)
-    except ImportError:
-        pass
-    beside = Path(sys.executable).with_name("rerun")
-    if beside.is_file() and os.access(beside, os.X_OK):
-        return str(beside)
-    return shutil.which("rerun")
 
 
 def _nanoseconds(t_s: np.ndarray) -> np.ndarray:
     """Seconds as timedelta64[ns], rounded (rerun's own float conversion truncates: 4.1 s → 4.099999999 s)."""
     return np.rint(np.asarray(t_s) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-
-
-def _port_accepts(host: str, port: int, timeout_s: float) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            return True
-    except OSError:
-        return False
-
-
-def _port_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-            return True
-        except OSError:
-            return False
 
 
 def integrate_attitude(q0_xyzw, omega: np.ndarray, ts: float) -> tuple[np.ndarray, list[float]]:
@@ -174,6 +63,13 @@ def integrate_attitude(q0_xyzw, omega: np.ndarray, ts: float) -> tuple[np.ndarra
         norm = math.sqrt(x * x + y * y + z * z + w * w)
         x, y, z, w = x / norm, y / norm, z / norm, w / norm
     return out, [x, y, z, w]
+
+
+def _status_name(status) -> str:
+    try:
+        return SolveStatus(status).name
+    except ValueError:
+        return str(status)
 
 
 @dataclass
@@ -219,8 +115,8 @@ class Telemetry:
     """
 
     def __init__(self, mode: RerunMode, vehicle, *, scenario_id: str = "", allocator: str = "",
-                 budget_s: float = TS, min_batch_steps: int = 10, max_batch_steps: int = 500,
-                 flush_interval_s: float = 0.2, ts: float = TS, recording_id: str | None = None):
+                 budget_s: float = SAMPLE_PERIOD_S, min_batch_steps: int = 10, max_batch_steps: int = 500,
+                 flush_interval_s: float = 0.2, ts: float = SAMPLE_PERIOD_S, recording_id: str | None = None):
         import rerun as rr
         if not mode.enabled:
             raise TelemetryError("--rerun off: no telemetry to open")
@@ -231,12 +127,11 @@ class Telemetry:
         self.base_upper = np.array([s.max_rad for s in vehicle.surfaces])
         self.lower, self.upper = self.base_lower.copy(), self.base_upper.copy()
         self.failures = FailureSet()
+        self._no_effectiveness = np.zeros((3, self.m))
         self._floating = np.zeros(self.m, dtype=bool)
         self._signs = [mount.sign for mount in surface_mounts(self.names, float(vehicle.span_m))]
         self.min_rows, self.max_rows, self.interval_s = min_batch_steps, max_batch_steps, flush_interval_s
         self.stats = TelemetryStats()
-        self.viewer_pid: int | None = None
-        self.where = ""
         self._alpha0 = float(vehicle.alpha_rad)
         self._quat = [0.0, math.sin(self._alpha0 / 2), 0.0, math.cos(self._alpha0 / 2)]   # xyzw, pitch = α₀
         self._last_method: str | None = None
@@ -245,10 +140,11 @@ class Telemetry:
         self._closed = False
         self._error: BaseException | None = None
 
-        sink = self._open_sink(mode)   # checks first: raises before anything is started
+        opened = open_sink(mode)   # checks first: raises before anything is started
+        self.where, self.viewer_pid = opened.where, opened.viewer_pid
         # over a transport the id is the run's, as the daemon's --rerun uses it: one recording, both processes
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
-        self.rec.set_sinks(sink, default_blueprint=blueprint(self.names))
+        self.rec.set_sinks(opened.sink, default_blueprint=blueprint(self.names))
         self.rec.send_recording_name(f"{scenario_id} {allocator}".strip() or "mpca-sim run")
         log_static(self.rec, self.names, float(vehicle.span_m))
 
@@ -261,72 +157,12 @@ class Telemetry:
         self._worker = threading.Thread(target=self._work, name="rerun-telemetry", daemon=True)
         self._worker.start()
 
-    # -- opening ------------------------------------------------------------------------------------------------
-    def _open_sink(self, mode: RerunMode):
-        rr = self.rr
-        if mode.kind == "save":
-            path = mode.path
-            if path.is_dir():
-                raise TelemetryError(f"--rerun save={path}: is a directory; give a file name (e.g. run.rrd)")
-            if not path.parent.exists():
-                raise TelemetryError(f"--rerun save={path}: directory {path.parent} does not exist")
-            self.where = f"recording saved to {path} (open it with: rerun {path})"
-            return rr.FileSink(str(path))
-        if mode.kind == "connect":
-            parts = urlsplit(mode.url)
-            port = parts.port or (443 if parts.scheme == "rerun+https" else DEFAULT_PORT)
-            if not _port_accepts(parts.hostname, port, 2.0):
-                raise TelemetryError(f"--rerun connect={mode.url}: no Rerun viewer or server answers there "
-                                     f"(start one with: rerun --bind 127.0.0.1 --port {port})")
-            self.where = f"streamed to {mode.url}"
-            return rr.GrpcSink(mode.url)
-        if mode.kind == "serve":
-            if not _port_free(mode.port):
-                raise TelemetryError(f"--rerun serve={mode.port}: port {mode.port} on 127.0.0.1 is in use")
-            url = f"rerun+http://127.0.0.1:{mode.port}/proxy"
-            self.where = f"served on {url} (127.0.0.1 only; view with: rerun {url})"
-            return rr.GrpcServerSink(bind_ip="127.0.0.1", port=mode.port)
-        if mode.kind == "spawn":
-            return rr.GrpcSink(self._spawn_viewer(mode.port))
-        raise TelemetryError(f"--rerun {mode}: unknown mode")
-
-    def _spawn_viewer(self, port: int) -> str:
-        """Start the native viewer on 127.0.0.1:``port`` (or reuse one already there); return its URL."""
-        url = f"rerun+http://127.0.0.1:{port}/proxy"
-        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-            raise TelemetryError("--rerun spawn needs a display (DISPLAY or WAYLAND_DISPLAY) for the viewer window; "
-                                 "use --rerun save=FILE.rrd and open it where there is one, or --rerun serve")
-        exe = rerun_executable()
-        if exe is None:
-            raise TelemetryError("--rerun spawn: no 'rerun' viewer binary found (it comes with rerun-sdk)")
-        if _port_accepts("127.0.0.1", port, 0.5):
-            self.where = f"streamed to the viewer already listening on {url}"
-            return url
-        subprocess.run([exe, "analytics", "disable"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                       timeout=30, check=False)
-        proc = subprocess.Popen([exe, "--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"],
-                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True, env={**os.environ, "RERUN_APP_ONLY": "true"})
-        deadline = time.monotonic() + 15.0
-        while not _port_accepts("127.0.0.1", port, 0.2):
-            if proc.poll() is not None:
-                raise TelemetryError(f"--rerun spawn: the viewer ({exe}) exited with code {proc.returncode} "
-                                     f"before listening (no usable display or GPU?)")
-            if time.monotonic() > deadline:
-                proc.terminate()
-                raise TelemetryError(f"--rerun spawn: the viewer did not listen on 127.0.0.1:{port} within 15 s")
-            time.sleep(0.05)
-        self.viewer_pid = proc.pid
-        self.where = f"streamed to a viewer spawned on {url} (pid {proc.pid}; it stays open)"
-        return url
-
     # -- the loop's observer ------------------------------------------------------------------------------------
     def failure(self, t_s: float, failure: Failure) -> None:
         """A failure reported to the allocator at ``t_s``: an event, new limits, the surface drawn red."""
         b, k, j = self._batch, int(round(t_s / self.ts)), failure.surface
         self.failures = self.failures.with_failure(failure)
-        _, self.lower, self.upper = apply_failures(np.zeros((3, self.m)), self.base_lower, self.base_upper,
-                                                   self.failures, (self.lower + self.upper) / 2)
+        self.lower, self.upper = self._limits_in_force((self.lower + self.upper) / 2)
         self._floating[j] = failure.kind == FailureKind.FLOATING
         what = {FailureKind.LOCKED: f"locked at {failure.position_rad * _DEG:.3g} deg",
                 FailureKind.LOSS: f"loses {100 * failure.loss_fraction:g}% of its effectiveness",
@@ -348,10 +184,7 @@ class Telemetry:
         np.subtract(control_accel, intercept, out=b.achieved[i])
         b.command[i], b.deflection[i] = command, deflection
         if self._floating.any():   # the allocator holds a floating surface where it is now
-            f = self._floating
-            b.lower[i], b.upper[i] = self.lower, self.upper
-            b.lower[i, f] = np.maximum(deflection[f] - math.radians(0.05), self.base_lower[f])
-            b.upper[i, f] = np.minimum(deflection[f] + math.radians(0.05), self.base_upper[f])
+            b.lower[i], b.upper[i] = self._limits_in_force(deflection)
         else:
             b.lower[i], b.upper[i] = self.lower, self.upper
         b.timing[i, 0], b.timing[i, 1] = result.compute_time_s, call_time_s
@@ -366,8 +199,14 @@ class Telemetry:
         self.stats.steps += 1
         self.stats.step_time_s.append(now - c0)
 
+    def _limits_in_force(self, position_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The position limits the allocator uses under the failures reported, as it derives them itself."""
+        _, lower, upper = apply_failures(self._no_effectiveness, self.base_lower, self.base_upper, self.failures,
+                                         position_rad)
+        return lower, upper
+
     def _status_event(self, b: _Batch, k: int, t_s: float, method: str, status: int) -> None:
-        name = SolveStatus(status).name if status in SolveStatus._value2member_map_ else str(status)
+        name = _status_name(status)
         if method != self._last_method:
             b.methods.append((k, t_s, method))
             fallback = self._primary is not None and method != self._primary
@@ -379,8 +218,7 @@ class Telemetry:
             b.events.append((k, t_s, level, text + f" (status {name})"))
         else:
             level = "INFO" if status in (SolveStatus.SOLVED, SolveStatus.INACCURATE) else "WARN"
-            old = SolveStatus(self._last_status).name if self._last_status in SolveStatus._value2member_map_ \
-                else str(self._last_status)
+            old = _status_name(self._last_status)
             b.events.append((k, t_s, level, f"t = {t_s:.2f} s: allocator status {old} -> {name} ({method})"))
         self._last_method, self._last_status = method, status
 
@@ -447,10 +285,6 @@ class Telemetry:
                 rr.TimeColumn("step", sequence=[k])]
 
     # -- the end ------------------------------------------------------------------------------------------------
-    def entity_paths(self) -> list[str]:
-        """The entities that get one row per step."""
-        return per_step_paths(self.names)
-
     def close(self, result=None, timeout_s: float = 10.0) -> None:
         """Send what is buffered (and, given the run's ``RunResult``, its end: instability, metrics), wait for
         the sender, flush the sink and close it (a file gets its footer). For ``serve`` the server stays up

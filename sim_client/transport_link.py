@@ -20,12 +20,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mpca.schemas import wire
-from mpca.schemas.contract import AllocationResult, Demand, Failure, FailureKind, SolveStatus
+from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Demand, Failure, FailureKind, SolveStatus
 
 log = logging.getLogger("mpca.sim")
 
 LOCKSTEP_TIMEOUT_S = 2.0   # lockstep: how long one command may take before the step counts as lost
-METHOD_NAMES = {1: "mpca", 2: "moic", 3: "hold"}
 CLOCKS = ("lockstep", "realtime")
 
 
@@ -48,7 +47,7 @@ class TransportLink:
 
     name = "transport"
 
-    def __init__(self, vehicle, clock: str = "lockstep", period_s: float = 0.02, run_id: int | None = None):
+    def __init__(self, vehicle, clock: str = "lockstep", period_s: float = SAMPLE_PERIOD_S, run_id: int | None = None):
         if clock not in CLOCKS:
             raise ValueError(f"clock {clock!r}: expected one of {CLOCKS}")
         self.vehicle, self.clock, self.period_s = vehicle, clock, period_s
@@ -157,10 +156,6 @@ class TransportLink:
         self.stats.latencies_s.append(received - sent)
         self.stats.fallbacks += bool(report.status_flags & wire.StatusFlags.FALLBACK)
         self.stats.deadline_misses += bool(report.status_flags & wire.StatusFlags.DEADLINE_MISS)
-        self.last_command = np.asarray(report.command_rad[:self.vehicle.m], dtype=float)
-        return AllocationResult(command_rad=self.last_command.copy(),
-                                unallocated=np.asarray(report.unallocated, dtype=float),
-                                saturation=np.asarray(report.saturation[:self.vehicle.m], dtype=np.uint8),
-                                status=SolveStatus.SOLVED, iterations=report.iterations,
-                                method=METHOD_NAMES.get(report.method, "unknown"),
-                                compute_time_s=report.compute_time_us * 1e-6)
+        result = report.to_result(self.vehicle.m)
+        self.last_command = result.command_rad.copy()
+        return result

@@ -11,13 +11,15 @@ from mpca.schemas import keys, wire
 
 from .transport_link import TransportLink
 
+from mpca.schemas.contract import SAMPLE_PERIOD_S
+
 
 class ZenohLink(TransportLink):
     """A :class:`TransportLink` on an open Zenoh session."""
 
     name = "zenoh"
 
-    def __init__(self, session, vehicle, vehicle_id: str = "x40a", clock: str = "lockstep", period_s: float = 0.02,
+    def __init__(self, session, vehicle, vehicle_id: str = "x40a", clock: str = "lockstep", period_s: float = SAMPLE_PERIOD_S,
                  run_id: int | None = None):
         super().__init__(vehicle, clock, period_s, run_id)
         self.session, self.vehicle_id = session, vehicle_id

@@ -1,4 +1,4 @@
-"""Limits hold on every command (DESIGN.md §3-4), over the generated step sequences of tools/step_sequences.py.
+"""Limits hold on every command (docs/design.md §3-4), over the generated step sequences of tools/step_sequences.py.
 
 The limits in force are computed here from the segment's failure, not read back from the allocator: the
 vehicle's position limits; for the locked right tail the band −1.5 deg ± 0.05 deg; for the floating body flap

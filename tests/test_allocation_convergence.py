@@ -1,4 +1,4 @@
-"""A constant reachable demand is met asymptotically by MPCA on its own linear actuator model (DESIGN.md §4:
+"""A constant reachable demand is met asymptotically by MPCA on its own linear actuator model (docs/design.md §4:
 the target is "a feasible inverse of the actuator model: inputs u^r whose outputs meet the preview r").
 
 The loop is closed on ActuatorModel.predict (the measured state passed every step), no preview (the allocator

@@ -1,4 +1,4 @@
-"""Failures (DESIGN.md §3, paper §IV.B) through the public Allocator and through apply_failures.
+"""Failures (docs/design.md §3, paper §IV.B) through the public Allocator and through apply_failures.
 
 LOCKED at p: every command for the surface stays in [p − 0.05 deg, p + 0.05 deg] from the step after the report,
 for MPCA and MOIC, with and without a measured actuator state; LOSS scales the surface's column of G by (1 − f);

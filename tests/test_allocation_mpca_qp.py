@@ -41,7 +41,7 @@ TIGHT = OsqpSettings(eps_abs=1e-9, eps_rel=0.0, max_iter=100000, polishing=True)
 
 # measured values are the worst over this file's instances
 OBJECTIVE_GAP = 1e-3          # |J_osqp − J_ref| / max(1, |J_ref|); measured 9.5e-8 (random), 1.1e-6 (sequences)
-FIRST_COMMAND_DEG = 0.05      # DESIGN.md §9; measured 2.1e-4 deg (random), 0.013 deg (floating segment)
+FIRST_COMMAND_DEG = 0.05      # docs/design.md §9; measured 2.1e-4 deg (random), 0.013 deg (floating segment)
 WHOLE_VECTOR_ATOL = 5e-5      # tight OSQP vs ReferenceSolver, every entry (rad, rad/s); measured 1.9e-5, and it is
                               # the reference that is off: cvxpy + Clarabel at gap/feasibility 1e-10 is accurate in
                               # z only to ~2e-5 on min-energy targets of unreachable demands (|q| ~ 600), see below

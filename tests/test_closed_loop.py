@@ -1,4 +1,4 @@
-"""The closed loop with the real allocators (issue 3): T1-1 flies with both, and MPCA tracks better."""
+"""The closed loop with the real allocators: T1-1 flies with both, and MPCA tracks better."""
 import pytest
 
 from mpca.service.allocator import Allocator

@@ -1,4 +1,4 @@
-"""The daemon's own side in Rerun (issue 6): ``mpca-allocator --rerun save=FILE`` logs one row per answered demand
+"""The daemon's own side in Rerun: ``mpca-allocator --rerun save=FILE`` logs one row per answered demand
 under allocator/, on the simulator's timelines, in the run's recording; the file verifies and reads back."""
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpca.service.telemetry import recording_id
+from mpca.schemas.keys import recording_id
 from mpca.service.zenoh_session import open_session
 from mpca.sim_client.loop import run, scenario_vehicle
 from mpca.sim_client.scenarios import get_scenario

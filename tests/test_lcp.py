@@ -383,7 +383,7 @@ def test_warm_start_from_the_unconstrained_solution_saves_pivots(capsys):
 def test_mpca_on_lcp_commands_equal_mpca_on_osqp_along_generated_sequences():
     """Twins stepped through every segment with synchronised state, so that only the tracking back end differs.
     Tight OSQP for both targets and the OSQP twin's tracking: commands within 1e-6 rad; production OSQP: within
-    DESIGN.md §9's 0.05 deg (measured 0.013 deg, the production tolerance of OSQP)."""
+    docs/design.md §9's 0.05 deg (measured 0.013 deg, the production tolerance of OSQP)."""
     for settings, bound in ((MPCASettings(osqp=TIGHT), COMMAND_ATOL_RAD), (MPCASettings(), math.radians(0.05))):
         diffs = []
         pair = {}
@@ -425,7 +425,7 @@ def test_tracking_solver_by_name_and_in_the_allocator():
 def test_the_monitors_calls_reach_the_lcp_back_end():
     mpca = MPCA(VEHICLE, LCP)
     mpca.prepare()                                   # sets both back ends up (the deadline monitor's warm-up)
-    assert mpca.tracking_solver.is_set_up
+    assert mpca.tracking_solver.lcp is not None
     mpca.set_time_limit(0.004)                       # accepted; Lemke's method is bounded by its pivot cap
     mpca.tracking_solver.update_settings(max_iter=7)
     assert mpca.tracking_solver.settings.max_pivots == 7

@@ -1,4 +1,4 @@
-"""The MAVLink 2 endpoint over real UDP on 127.0.0.1 (issue 5): lockstep equals in-process, a common-dialect-only
+"""The MAVLink 2 endpoint over real UDP on 127.0.0.1: lockstep equals in-process, a common-dialect-only
 client sees heartbeats and HIL_ACTUATOR_CONTROLS and injects and clears servo failures, malformed datagrams and a
 bounded flood are counted, signing refuses unsigned failure commands."""
 from __future__ import annotations

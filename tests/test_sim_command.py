@@ -1,4 +1,4 @@
-"""The approach-and-landing rate command (sim_client/command.py, DESIGN.md §3)."""
+"""The approach-and-landing rate command (sim_client/command.py, docs/design.md §3)."""
 import math
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""mpca.schemas.keys: the Zenoh key expressions of DESIGN.md §5, and vehicle ids that would break them are refused."""
+"""mpca.schemas.keys: the Zenoh key expressions of docs/design.md §5, and vehicle ids that would break them are refused."""
 import pytest
 
 from mpca.schemas import keys

@@ -22,12 +22,12 @@ Outputs:
 * ``--md``: Markdown, one table per paper table: our pitch-rate MSE and max error for both allocators, the paper's,
   and the MOIC/MPCA ratios (ours and the paper's) side by side; a table of the other numbers (roll/yaw, compute
   time, wall time, solver statuses, saturation); the static peers' columns next to MPCA's and MOIC's (pitch-rate
-  MSE and max error, roll/yaw max error, compute time); one target line per case and the DESIGN.md §9 verdicts
+  MSE and max error, roll/yaw max error, compute time); one target line per case and the docs/design.md §9 verdicts
   (MPCA against MOIC, the paper's comparison). The same Markdown is printed on stdout at the end.
 * ``--plots DIR``: per case ``<id>_rates.png`` (pitch and roll rate error vs time, deg/s; MPCA thick, MOIC thin, as
   the paper's Figs. 5, 6, 8, 10, 12) and ``<id>_surfaces.png`` (the six deflections, deg; cf. Figs. 7, 9, 11, 13, 14).
 
-Targets (DESIGN.md §9), checked per case and reported, never hidden:
+Targets (docs/design.md §9), checked per case and reported, never hidden:
 
 * MPCA below MOIC on pitch-rate MSE and on max error, and MPCA bounded. A MOIC run that went unstable counts as
   worse than a bounded MPCA run (its metrics cover only the steps before it stopped, so the numbers alone would not
@@ -49,12 +49,15 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from mpca.schemas.contract import SAMPLE_PERIOD_S
+
 from mpca.schemas.vehicle import VehicleFileError, load_vehicle
+from mpca.service.allocator import METHOD_LABELS
 from mpca.sim_client.report import finite_or_none, run_case
 from mpca.sim_client.scenarios import PAPER_RESULTS, SCENARIO_IDS, SCENARIOS
 
 PROG = "reproduce_tables"
-METHODS = ("mpca", "moic", "pinv", "wls")  # MPCA first: the longer runs start first, which balances the pool
+METHODS = METHOD_LABELS  # MPCA first: the longer runs start first, which balances the pool
 PEERS = ("pinv", "wls")                    # static peers of MOIC: extra columns, no targets
 TAIL_RATIO_TARGET = 10.0
 
@@ -114,7 +117,7 @@ def is_tail_failure(case_id: str, vehicle) -> bool:
 
 
 def judge(mpca: dict, moic: dict, tail: bool) -> dict:
-    """The DESIGN.md §9 checks for one case; each entry True/False (None: a run is missing)."""
+    """The docs/design.md §9 checks for one case; each entry True/False (None: a run is missing)."""
     if "error" in mpca or "error" in moic:
         return {"mse_lower": None, "max_err_lower": None, "mpca_bounded": None,
                 "tail_ratio": None if tail else "n/a"}
@@ -342,7 +345,7 @@ def markdown(rows: list[dict], config: dict, verdict: dict, vehicle) -> str:
                      + " | ".join(num(m, "roll_max") for m in mets) + " | "
                      + " | ".join(num(m, "yaw_max") for m in mets) + " | "
                      + " | ".join(comp(m) for m in mets) + " |")
-    L += ["", "## Targets per case (DESIGN.md §9)", ""]
+    L += ["", "## Targets per case (docs/design.md §9)", ""]
     for r in rows:
         t = r["targets"]
         line = (f"- {r['id']}: MPCA < MOIC on pitch MSE {_pf(t['mse_lower'])} ({_our_ratio(r, 'mse')}); "
@@ -488,7 +491,7 @@ def main(argv: list[str] | None = None) -> int:
     if not {"mpca", "moic"} <= set(chosen):
         return usage("--allocators must include mpca and moic (the tables compare them)")
     methods = tuple(m for m in METHODS if m in chosen)
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= 0.02):
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration >= SAMPLE_PERIOD_S):
         return usage(f"--duration {args.duration:g}: must be at least one 0.02 s step")
     if args.jobs < 1:
         return usage(f"--jobs {args.jobs}: must be ≥ 1")

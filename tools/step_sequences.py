@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpca.service.allocation.actuator import ActuatorModel
-from mpca.schemas.contract import Demand, Failure, FailureKind
+from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind
 
 SEGMENTS = ("nominal", "saturated", "infeasible_target", "locked", "loss", "floating")
 PREVIEW_STEPS = 10
@@ -40,7 +40,7 @@ def _deflection_path(vehicle, steps: int, scale: float, jumps: bool, rng) -> np.
     if jumps:
         levels = rng.uniform(-1.0, 1.0, size=(steps // 15 + 1, vehicle.m))
         return centre + scale * half * np.repeat(levels, 15, axis=0)[:steps]
-    t = np.arange(steps) * 0.02
+    t = np.arange(steps) * SAMPLE_PERIOD_S
     freq = rng.uniform(0.2, 1.5, size=(3, vehicle.m))
     phase = rng.uniform(0, 2 * math.pi, size=(3, vehicle.m))
     wave = np.sin(2 * math.pi * freq[None] * t[:, None, None] + phase[None]).mean(axis=1)
@@ -59,7 +59,7 @@ def generate_steps(vehicle, steps_per_segment: int = 200, seed: int = 0) -> list
         n = steps_per_segment + PREVIEW_STEPS
         scale = {"saturated": 1.5, "infeasible_target": 1.0}.get(segment, 0.5)
         path = _deflection_path(vehicle, n, scale, segment == "infeasible_target", rng)
-        t = np.arange(n) * 0.02
+        t = np.arange(n) * SAMPLE_PERIOD_S
         drift = 1.0 + 0.05 * np.sin(2 * math.pi * 0.1 * t[:, None, None] + rng.uniform(0, 6, (1, 3, vehicle.m)))
         qbar = 1.0 + 0.2 * np.sin(2 * math.pi * 0.05 * t)
         g = g_nominal[None] * drift * qbar[:, None, None]
@@ -73,11 +73,11 @@ def generate_steps(vehicle, steps_per_segment: int = 200, seed: int = 0) -> list
 def floating_position(vehicle, k: int) -> tuple[float, float]:
     """Where the floating surface trails at step k (rad, rad/s): a slow wander with the flow."""
     amplitude, omega = math.radians(4.0), 2 * math.pi * 0.3
-    return vehicle.preferred_rad[FLOATING_SURFACE] + amplitude * math.sin(omega * k * 0.02), \
-        amplitude * omega * math.cos(omega * k * 0.02)
+    return vehicle.preferred_rad[FLOATING_SURFACE] + amplitude * math.sin(omega * k * SAMPLE_PERIOD_S), \
+        amplitude * omega * math.cos(omega * k * SAMPLE_PERIOD_S)
 
 
-def replay(vehicle, steps: list[RecordedStep], allocate, dt_s: float = 0.02):
+def replay(vehicle, steps: list[RecordedStep], allocate, dt_s: float = SAMPLE_PERIOD_S):
     """Drive ``allocate(step, demand) -> command`` through ``steps`` with the actuator state closed on the
     linear model; failures are handed over in ``step.failure``. Each segment (``step.index == 0``) restarts
     at the preferred deflections at rest: ``allocate`` should start a fresh allocator there too."""

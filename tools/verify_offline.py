@@ -32,7 +32,7 @@ from mpca.service.allocation.mpca import MPCA  # noqa: E402
 from mpca.service.allocation.reference import ReferenceSolver  # noqa: E402
 from mpca.schemas.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
 
-TOLERANCE_DEG = 0.05  # DESIGN.md §9: first command within 0.05 deg of the reference
+TOLERANCE_DEG = 0.05  # docs/design.md §9: first command within 0.05 deg of the reference
 
 
 def _gap(production: float, reference: float) -> float:

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-DEFAULT_DT_S = 0.02  # T_s of the paper (§IV)
+from mpca.schemas.contract import SAMPLE_PERIOD_S
+
+DEFAULT_DT_S = SAMPLE_PERIOD_S
 
 
 def continuous_model(zeta: np.ndarray, omega_n_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Control effectiveness and position limits with failures applied (DESIGN.md §3, paper §IV.B).
+"""Control effectiveness and position limits with failures applied (docs/design.md §3, paper §IV.B).
 
 The demand carries G(θ_k) of the healthy vehicle (eq. 3); the allocator applies what it knows of failures:
 
@@ -35,10 +35,6 @@ class FailureSet:
     def mask(self) -> int:
         """Bit j set when surface j has failed."""
         return sum(1 << f.surface for f in self.failures)
-
-    @property
-    def has_floating(self) -> bool:
-        return any(f.kind == FailureKind.FLOATING for f in self.failures)
 
 
 def apply_failures(effectiveness: np.ndarray, lower_rad: np.ndarray, upper_rad: np.ndarray,
@@ -81,6 +77,6 @@ def axis_scale(effectiveness: np.ndarray) -> np.ndarray:
 
     The QPs weigh output errors after this scaling, so a weight is "per radian of coordinated deflection",
     the same on every axis and at every dynamic pressure, and the problems stay well conditioned (roll
-    authority is five times pitch authority here: unscaled, the weights' ratio grows by its square)."""
+    authority is about four times pitch authority here: unscaled, the weights' ratio grows by its square)."""
     norms = np.linalg.norm(effectiveness, axis=1)
     return np.where(norms > MIN_AXIS_AUTHORITY, 1.0 / np.maximum(norms, MIN_AXIS_AUTHORITY), 1.0)

@@ -13,11 +13,21 @@ from mpca.schemas.contract import SolveStatus
 
 
 class HighsSolver:
-    """Solve LPs with HiGHS, keeping the model and basis between steps."""
+    """A :class:`~mpca.service.allocation.qp.QPBackend` for LPs (P = 0): HiGHS, keeping the model and basis
+    between steps."""
 
     def __init__(self, dynamic_slots: np.ndarray | None = None):
         self.dynamic_slots = dynamic_slots  # slots of A.data that may change between solves; None = all
         self._highs: highspy.Highs | None = None
+
+    def prepare(self, qp: QuadraticProgram) -> None:
+        """Pass the model to HiGHS now unless done (otherwise the first solve does)."""
+        if self._highs is None:
+            self._setup(qp)
+
+    def update_settings(self, **settings) -> None:
+        """The deadline monitor's ``time_limit`` and ``max_iter`` do not apply: an LP of a few dozen rows
+        takes a few simplex iterations from the last basis (MOIC is the fallback and always runs to its end)."""
 
     def _setup(self, qp: QuadraticProgram) -> None:
         h = highspy.Highs()

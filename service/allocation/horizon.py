@@ -1,7 +1,8 @@
 """Pieces the MPCA stages share: the model as equality rows over the horizon, per-step views, previews.
 
-Both QPs keep the inputs u_0..u_{N−1} and the states x_1..x_N as variables (the sparse form of eq. 10), so
-the model enters as equality rows and G only as a few small blocks: updates touch few values.
+The tracking QP keeps the inputs ū_0..ū_{N−1} and the states x̄_1..x̄_N as variables (the sparse form of eq. 10),
+so the model enters as equality rows and G only as a few small blocks (:func:`add_dynamics`); the target QP is
+condensed (``target.py``) and uses only the per-step views and the preview.
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ def per_step(vector: np.ndarray, start: int, width: int, horizon: int) -> np.nda
 
 def preview_horizon(y_des: np.ndarray, preview: np.ndarray | None, horizon: int) -> np.ndarray:
     """r_{k+1} … r_{k+N} (N, 3): the preview, its last row held where it is shorter than N; y_des held
-    throughout when there is none (DESIGN.md §3: a client without a preview gets "hold the last demand")."""
+    throughout when there is none (docs/design.md §3: a client without a preview gets "hold the last demand")."""
     r = np.empty((horizon, 3))
     if preview is None or len(preview) == 0:
         r[:] = y_des

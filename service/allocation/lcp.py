@@ -44,10 +44,8 @@ flipped (with J = ½uᵀLu + bᵀu, stationarity is w = Lu + b + Rᵀv, which is
 its s, z blocks are stacked in the order of M's rows. M is positive semidefinite (zᵀMz = uᵀLu), and here L is
 positive definite (the input weight r·I on ū, S on ε), so u, hence the command, is unique.
 
-**Lemke's method** (:func:`lemke`) with covering vector d > 0 in the coordinates of the starting basis, the
-lexicographic minimum-ratio rule (no cycling under degeneracy), a pivot cap, and ray termination reported as
-such. It is a *revised* method: each pivot solves the basis's small square system afresh (the rows whose w is
-nonbasic against the basic z columns and d), never updating a tableau, so no rounding accumulates.
+**Lemke's method** (``lemke.py``) with covering vector d > 0 in the coordinates of the starting basis, the
+lexicographic minimum-ratio rule, a pivot cap, and ray termination reported as such.
 
 **Warm start** (paper §III.E: "the solution of the unconstrained MPCA problem ... be the starting point").
 Lemke's method may start from any complementary basis whose principal block M_αα is nonsingular: a principal
@@ -70,251 +68,17 @@ LU of the ~90×90 basis block and one product with M).
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from enum import Enum
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, lu_factor, lu_solve
-from scipy.linalg.lapack import dgetrf as _getrf, dgetrs as _getrs
 
+from .lemke import LemkeResult, Termination, lemke
 from .qp import INFINITY, QPSolution, QuadraticProgram
 from .settings import LcpSettings, LcpWarmStart
 from mpca.schemas.contract import SolveStatus
 
 _FINITE = INFINITY / 10            # |bound| at or beyond this is "no bound" (OSQP's convention, qp.py)
-_SINGULAR_RCOND = 1e-14            # a basis whose LU pivots spread more than this is singular
 _INACCURATE = 1e-7                 # a final basic value below −this (relative to |q|) makes the status INACCURATE
-
-
-class Termination(str, Enum):
-    """How :func:`lemke` stopped."""
-
-    SOLUTION = "solution"          # complementary and non-negative: solved
-    RAY = "ray"                    # secondary ray: the entering variable is unblocked; for PSD M, no solution
-    MAX_PIVOTS = "max_pivots"      # the pivot cap
-    SINGULAR = "singular"          # a basis turned numerically singular (rounding; not in exact arithmetic)
-
-
-@dataclass(frozen=True)
-class LemkeResult:
-    """``w = q + M z``; ``basis`` marks the pairs whose z is basic at the end (a warm start for the next solve)."""
-
-    z: np.ndarray
-    w: np.ndarray
-    termination: Termination
-    pivots: int
-    basis: np.ndarray
-    start: int               # index of the warm-start candidate used; −1: the cold start (none given or all singular)
-    reason: str = ""
-    ties: int = 0            # ratio tests with a tie decided by the lexicographic rule (degenerate pivots)
-    infeasibility: float = 0.0  # the most negative z or w of the final basic solution, before clipping to 0
-
-
-def _factor(matrix: np.ndarray):
-    """LU of a square basis block, or None when it is numerically singular."""
-    if matrix.shape[0] == 0:
-        return ()
-    lu, piv, info = _getrf(matrix)
-    diag = np.abs(np.diag(lu))
-    if not np.all(np.isfinite(diag)) or diag.min() <= _SINGULAR_RCOND * max(diag.max(), 1.0):
-        return None
-    return lu, piv
-
-
-def _solve(factors, rhs: np.ndarray, trans: int = 0) -> np.ndarray:
-    if factors == ():
-        return np.zeros((0,) + rhs.shape[1:])
-    x, info = _getrs(*factors, rhs, trans=trans)
-    return x
-
-
-def lemke(M: np.ndarray, q: np.ndarray, max_pivots: int = 500, warm_basis=None,
-          pivot_tolerance: float = 1e-11, tie_tolerance: float = 1e-9,
-          feasibility_tolerance: float = 1e-9, pick_best: bool = False) -> LemkeResult:
-    """Solve ``w − M z = q, w, z ≥ 0, wᵀz = 0`` by Lemke's complementary pivoting (paper §III.E).
-
-    The auxiliary problem is ``w = q + M z + d z₀``. Start: a complementary basis B₀ from ``warm_basis`` (a bool
-    mask, z_i basic where True, or a sequence of masks: the first whose principal block M_αα is nonsingular, or
-    with ``pick_best`` the one with the fewest negative basic values, each candidate costing a factorisation;
-    default, or none usable: all w basic), with d = B₀·1, i.e. d = 1 in the coordinates of that basis (see the
-    module docstring); d = 1 for the cold start. If the starting basis is feasible it is the solution (0 pivots).
-    Otherwise z₀ enters, the most negative basic variable leaves, and each following pivot brings in the
-    complement of the variable that just left, the leaving variable chosen by the minimum-ratio test with
-    lexicographic tie-breaking (rows of [x_B, B⁻¹B₀] divided by the pivot entry: the lexicographic minimum; z₀
-    first when it ties). Ends when z₀ leaves (solution), when the entering column blocks nowhere (ray), or at
-    ``max_pivots``. Pivots count basis exchanges, the entry of z₀ included.
-    """
-    M = np.asarray(M, dtype=float)
-    q = np.asarray(q, dtype=float)
-    n = q.size
-    if warm_basis is None:
-        candidates_ = []
-    elif isinstance(warm_basis, np.ndarray) and warm_basis.ndim == 1:
-        candidates_ = [warm_basis]
-    else:
-        candidates_ = list(warm_basis)
-    alpha, start, used, x0 = np.zeros(n, dtype=bool), (), -1, None
-    fewest = n + 1
-    for k, candidate in enumerate(candidates_):
-        candidate = np.asarray(candidate, dtype=bool)
-        factors_ = _factor(M[np.ix_(candidate, candidate)]) if candidate.any() else ()
-        if factors_ is None:                    # singular principal block: not a basis
-            continue
-        z = np.zeros(n)
-        z[candidate] = _solve(factors_, -q[candidate])
-        w = q + M @ z
-        w[candidate] = 0.0
-        values = np.where(candidate, z, w)       # q' = B₀⁻¹q, in pair order
-        negative = int(np.count_nonzero(values < -feasibility_tolerance))
-        if negative < fewest:
-            alpha, start, used, x0, fewest = candidate.copy(), factors_, k, values, negative
-        if not pick_best or negative == 0:       # "first": the first basis; "best": stop at a feasible one
-            break
-    warm = used
-    if x0 is None:                               # the cold start: z = 0, w = q
-        x0 = q.copy()
-    if n == 0 or x0.min() >= -feasibility_tolerance:
-        z, w = np.where(alpha, x0, 0.0), np.where(alpha, 0.0, x0)
-        return LemkeResult(np.maximum(z, 0.0), np.maximum(w, 0.0), Termination.SOLUTION, 0, alpha, warm,
-                           infeasibility=float(max(-x0.min(initial=0.0), 0.0)))
-
-    d = (~alpha).astype(float) - M[:, alpha].sum(axis=1)     # d = B₀·1
-    w_basic = ~alpha                       # W: pairs with w basic
-    z_basic = alpha.copy()                 # Z: pairs with z basic (z₀ basic from the first pivot on)
-
-    def lex_rows(candidates, a):
-        """Rows of B⁻¹B₀ (pair order) for the basic variables ``candidates`` ((kind, pair) tuples), each
-        divided by its pivot entry a > 0: yᵀB = e_β, then yᵀ(column of B₀ for each pair)."""
-        rows_ = np.flatnonzero(~w_basic)
-        cols_ = np.flatnonzero(z_basic)
-        out = []
-        for (kind, pair), a_k in zip(candidates, a):
-            y = np.zeros(n)
-            rhs = np.zeros(cols_.size + 1)
-            if kind == "w":
-                y[pair] = 1.0
-                rhs -= np.append(M[pair, cols_], d[pair])
-            elif kind == "z":
-                rhs[np.searchsorted(cols_, pair)] = -1.0
-            else:                          # z₀
-                rhs[-1] = -1.0
-            y[rows_] = _solve(factors, rhs, trans=1)
-            b0 = np.where(alpha, -(M.T @ y), y)
-            out.append(b0 / a_k)
-        return np.array(out)
-
-    def lex_min(candidates, a):
-        """Index (into candidates) of the lexicographically smallest row."""
-        vectors = lex_rows(candidates, a)
-        alive = np.arange(len(candidates))
-        for j in range(n):
-            col = vectors[alive, j]
-            keep = col <= col.min() + tie_tolerance * max(1.0, abs(col.min()))
-            alive = alive[keep]
-            if alive.size == 1:
-                break
-        return int(alive[0])
-
-    # first pivot: z₀ enters at max(−x0), ties to the largest pair index (lexicographic, with d' = 1)
-    low = x0.min()
-    first = np.flatnonzero(x0 <= low + tie_tolerance * max(1.0, abs(low)))
-    r = int(first.max())
-    if alpha[r]:
-        z_basic[r], entering = False, ("w", r)
-    else:
-        w_basic[r], entering = False, ("z", r)
-    pivots, ties = 1, int(first.size > 1)
-    factors = ()
-
-    while True:
-        rows = np.flatnonzero(~w_basic)                        # equations w_i = 0
-        cols = np.flatnonzero(z_basic)                         # basic z (z₀ is the last column)
-        K = np.empty((rows.size, cols.size + 1))
-        K[:, :-1] = M.take(rows, 0).take(cols, 1)
-        K[:, -1] = d[rows]
-        factors = _factor(K)
-        if factors is None:
-            return _result(M, q, cols, z_basic, None, Termination.SINGULAR, pivots, warm,
-                           "basis numerically singular", ties)
-        kind, e = entering
-        rhs = np.zeros((rows.size, 2))
-        rhs[:, 0] = -q[rows]
-        if kind == "z":
-            rhs[:, 1] = -M[rows, e]
-        else:                                                  # w_e enters: its equation becomes w_e = t
-            rhs[np.searchsorted(rows, e), 1] = 1.0
-        sol = _solve(factors, rhs)
-        # w = q + M z + d z₀ for the basic w, value and rate of change together (one product with all of M)
-        full = np.zeros((n, 2))
-        full[cols] = sol[:-1]
-        if kind == "z":
-            full[e, 1] = 1.0
-        w_all = M @ full + np.outer(d, sol[-1])
-        w_all[:, 0] += q
-        w_rows = np.flatnonzero(w_basic)
-
-        # ratio test over the basic variables, in this order: z (cols), z₀, w (w_rows)
-        values = np.concatenate([sol[:, 0], w_all[w_rows, 0]])
-        steps = np.concatenate([sol[:, 1], w_all[w_rows, 1]])
-        blocking = np.flatnonzero(steps < -pivot_tolerance)
-        if blocking.size == 0:
-            return _result(M, q, cols, z_basic, sol[:, 0], Termination.RAY, pivots, warm,
-                           f"secondary ray: {kind}{e} enters unblocked (no solution for PSD M: the QP is infeasible)",
-                           ties)
-        if pivots >= max_pivots:
-            return _result(M, q, cols, z_basic, sol[:, 0], Termination.MAX_PIVOTS, pivots, warm,
-                           f"pivot cap {max_pivots} reached with z0 = {sol[-1, 0]:.3g}", ties)
-        a = -steps[blocking]
-        ratios = np.maximum(values[blocking], 0.0) / a
-        best = ratios.min()
-        tied = blocking[ratios <= best + tie_tolerance * max(1.0, best)]
-
-        def name(k):
-            if k < cols.size:
-                return ("z", int(cols[k]))
-            return ("z0", -1) if k == cols.size else ("w", int(w_rows[k - cols.size - 1]))
-
-        candidates = [name(k) for k in tied]
-        if ("z0", -1) in candidates:
-            leaving = ("z0", -1)
-        elif len(candidates) == 1:
-            leaving = candidates[0]
-        else:
-            leaving = candidates[lex_min(candidates, -steps[tied])]
-            ties += 1
-
-        if kind == "z":
-            z_basic[e] = True
-        else:
-            w_basic[e] = True
-        pivots += 1
-        if leaving[0] == "z0":
-            return _result(M, q, np.flatnonzero(z_basic), z_basic, None, Termination.SOLUTION, pivots, warm,
-                           ties=ties)
-        lk, lp = leaving
-        if lk == "z":
-            z_basic[lp], entering = False, ("w", lp)
-        else:
-            w_basic[lp], entering = False, ("z", lp)
-
-
-def _result(M, q, cols, z_basic, value, termination, pivots, warm, reason="", ties=0) -> LemkeResult:
-    """The LemkeResult: for a solution, z and w recomputed from the final complementary basis (z₀ = 0)."""
-    n = q.size
-    z = np.zeros(n)
-    if termination == Termination.SOLUTION:
-        factors = _factor(M[np.ix_(cols, cols)])
-        if factors is None:
-            return LemkeResult(z, q.copy(), Termination.SINGULAR, pivots, z_basic.copy(), warm,
-                               "final basis numerically singular", ties)
-        z[cols] = _solve(factors, -q[cols])
-    elif value is not None:
-        z[cols] = value[:-1]
-    w = q + M @ z
-    if termination == Termination.SOLUTION:
-        w[cols] = 0.0
-    infeasibility = float(max(-z.min(initial=0.0), -w.min(initial=0.0), 0.0))
-    z, w = np.maximum(z, 0.0), np.maximum(w, 0.0)
-    return LemkeResult(z, w, termination, pivots, z_basic.copy(), warm, reason, ties, infeasibility)
 
 
 # ---- the QP as an LCP --------------------------------------------------------------------------------------------
@@ -519,7 +283,7 @@ class Bounds:
 
 
 class LcpSolver:
-    """Back end with OsqpSolver's interface (``solve(qp, matrices_changed) -> QPSolution``) that condenses the QP,
+    """A :class:`~mpca.service.allocation.qp.QPBackend` that condenses the QP,
     casts its KKT conditions as the LCP of eq. 21-22 and solves it by Lemke's method (module docstring).
 
     ``eliminated``: the QP's columns the model rows determine (for the tracking QP, its x̄ block). The condensed
@@ -539,14 +303,11 @@ class LcpSolver:
         # "unconstrained" (its active set), "unconstrained_bounds" (its bounds only), "previous", "cold"
         self._previous_basis: np.ndarray | None = None
 
-    @property
-    def is_set_up(self) -> bool:
-        return self.lcp is not None
-
-    def setup(self, qp: QuadraticProgram) -> None:
-        """Condense now (otherwise the first solve does)."""
-        self.lcp = CondensedLcp(qp, self.eliminated)
-        self._previous_basis = None
+    def prepare(self, qp: QuadraticProgram) -> None:
+        """Condense now unless done (otherwise the first solve does)."""
+        if self.lcp is None:
+            self.lcp = CondensedLcp(qp, self.eliminated)
+            self._previous_basis = None
 
     def update_settings(self, **settings) -> None:
         """OsqpSolver's call from MPCA and the deadline monitor. ``max_iter`` sets the pivot cap; ``time_limit``
@@ -561,7 +322,7 @@ class LcpSolver:
     def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
         """Solve the QP's LCP (rebuilding M first when ``matrices_changed``); the warm start of ``settings``."""
         if self.lcp is None:
-            self.setup(qp)
+            self.prepare(qp)
             matrices_changed = False
         lcp, s = self.lcp, self.settings
         if matrices_changed:

@@ -22,7 +22,7 @@ from .highs import HighsSolver
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import MOICSettings
 from .static import StaticAllocator, rate_limited_box  # noqa: F401  (rate_limited_box: public here too)
-from mpca.schemas.contract import USABLE, SolveStatus
+from mpca.schemas.contract import SAMPLE_PERIOD_S, USABLE, SolveStatus
 
 
 class MOICProblem:
@@ -74,8 +74,9 @@ class MOIC(StaticAllocator):
 
     method = "moic"
 
-    def __init__(self, vehicle, settings: MOICSettings = MOICSettings(), dt_s: float = 0.02, solver=None):
+    def __init__(self, vehicle, settings: MOICSettings = MOICSettings(), dt_s: float = SAMPLE_PERIOD_S, solver=None):
         super().__init__(vehicle, dt_s)
+        self.settings = settings
         self.problem = MOICProblem(vehicle.m, settings)
         self.solver = solver if solver is not None else HighsSolver(self.problem.dynamic_slots)
         self.last_solution = None  # the LP solution of the last step, for diagnostics

@@ -15,6 +15,7 @@ tracking QP may instead go to Lemke's method on its LCP form (paper §III.E, ``l
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Callable
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from .effectiveness import FailureSet, apply_failures, axis_scale, validate_fail
 from .horizon import preview_horizon
 from .limits import saturation_flags
 from .lcp import LcpSolver
-from .qp import OsqpSolver
+from .qp import OsqpSolver, QPBackend
 from .settings import MPCASettings, TrackingSolver
 from .target import TargetProblem
 from .tracking import TrackingProblem
@@ -44,7 +45,9 @@ class MPCAState:
 
 
 class MPCA:
-    """Two-stage MPC allocator. ``solver_factory()`` makes one back end per QP; without it the target QP gets an
+    """Two-stage MPC allocator, an :class:`~mpca.service.allocation.method.AllocationMethod`.
+
+    ``solver_factory()`` makes one :class:`QPBackend` per QP; without it the target QP gets an
     :class:`OsqpSolver` and the tracking QP the back end ``settings.tracking_solver`` names (OSQP, or
     :class:`LcpSolver`: Lemke's method on eq. 21-22, condensed by eliminating the x̄ block)."""
 
@@ -56,7 +59,8 @@ class MPCA:
         self.model = ActuatorModel.from_vehicle(vehicle, settings.dt_s)
         self.target = TargetProblem(self.model, settings.horizon, settings.target)
         self.tracking = TrackingProblem(self.model, settings.horizon, settings.tracking)
-        self._make_solver = solver_factory if solver_factory is not None else (lambda: OsqpSolver(settings.osqp))
+        self._make_solver: Callable[[], QPBackend] = solver_factory if solver_factory is not None \
+            else (lambda: OsqpSolver(settings.osqp))
         if solver_factory is None and settings.tracking_solver == TrackingSolver.LCP:
             eliminated = np.arange(self.tracking.x0, self.tracking.ep0)   # x̄_1..x̄_N: fixed by the model rows
             self._make_tracking_solver = lambda: LcpSolver(eliminated, settings.lcp)
@@ -81,18 +85,31 @@ class MPCA:
     def prepare(self) -> None:
         """Set both solvers up now on the QPs as they stand, so that the next step pays no set-up cost
         (the deadline monitor does this when it warms up)."""
-        for solver, problem in ((self.target_solver, self.target), (self.tracking_solver, self.tracking)):
-            if isinstance(solver, (OsqpSolver, LcpSolver)) and not solver.is_set_up:
-                solver.setup(problem.qp)
+        self.target_solver.prepare(self.target.qp)
+        self.tracking_solver.prepare(self.tracking.qp)
+
+    def follow(self, command_rad: np.ndarray) -> None:
+        """Another method answered this step. MPCA keeps its own reference and estimate: the measured actuator
+        state of the next demand tells it where the surfaces went."""
 
     def set_time_limit(self, seconds: float | None) -> None:
-        """OSQP's wall-clock limit for each of the two QPs (None: none). The deadline monitor sets it; a QP
-        stopped by it returns its last iterate, projected onto the limits, with status TIME_LIMIT."""
-        limit = self.settings.osqp.time_limit if seconds is None else seconds
-        if limit != getattr(self, "_time_limit", None):
+        """The wall-clock time the step may spend in the solvers (None: OSQP's configured limit), shared equally
+        by the two QPs. The deadline monitor sets it; a QP stopped by it returns its last iterate, projected onto
+        the limits, with status TIME_LIMIT."""
+        limit = self.settings.osqp.time_limit if seconds is None else 0.5 * seconds
+        if limit != self._time_limit:
             self._time_limit = limit
             self.target_solver.update_settings(time_limit=limit)
             self.tracking_solver.update_settings(time_limit=limit)
+
+    def diagnostics(self) -> tuple[np.ndarray | None, tuple[int, int] | None]:
+        """(y^r_1, (target, tracking) iterations) of the last usable step: the output the target calculation
+        plans one step ahead, y^r_1 = G·δ^r_1 (eq. 10-11, rad/s²); (None, None) before the first."""
+        if self.last_target is None or self._configured is None:
+            return None, None
+        _, x_ref = self.target.unpack(self.last_target.z)
+        tracking = 0 if self.last_tracking is None else self.last_tracking.iterations
+        return self._configured["g"] @ x_ref[0][:self.vehicle.m], (self.last_target.iterations, tracking)
 
     def set_failure(self, failure: Failure) -> None:
         validate_failure(failure, self.vehicle.m)

@@ -32,7 +32,7 @@ import numpy as np
 from .limits import AT_LIMIT_RAD
 from .static import StaticAllocator
 from .settings import PinvSettings
-from mpca.schemas.contract import SolveStatus
+from mpca.schemas.contract import SAMPLE_PERIOD_S, SolveStatus
 
 
 def diagonal_weights(values, size: int, name: str) -> np.ndarray:
@@ -72,16 +72,23 @@ def redistributed_pinv(g: np.ndarray, y: np.ndarray, preferred: np.ndarray, lowe
         free[worst] = False
 
 
-class PseudoInverse(StaticAllocator):
-    """Weighted pseudo-inverse with clipping, and by default redistribution (module docstring)."""
+class WeightedStatic(StaticAllocator):
+    """A static allocator with diagonal output and input weights W_v, W_u from its settings (pinv, WLS)."""
 
-    method = "pinv"
-
-    def __init__(self, vehicle, settings: PinvSettings = PinvSettings(), dt_s: float = 0.02):
+    def __init__(self, vehicle, settings, dt_s: float = SAMPLE_PERIOD_S):
         super().__init__(vehicle, dt_s)
         self.settings = settings
         self.w_v = diagonal_weights(settings.output_weights, 3, "output_weights")
         self.w_u = diagonal_weights(settings.input_weights, vehicle.m, "input_weights")
+
+
+class PseudoInverse(WeightedStatic):
+    """Weighted pseudo-inverse with clipping, and by default redistribution (module docstring)."""
+
+    method = "pinv"
+
+    def __init__(self, vehicle, settings: PinvSettings = PinvSettings(), dt_s: float = SAMPLE_PERIOD_S):
+        super().__init__(vehicle, settings, dt_s)
         if settings.redistribution_passes < 0:
             raise ValueError(f"redistribution_passes {settings.redistribution_passes}: must be ≥ 0")
 

@@ -6,14 +6,18 @@ Every optimisation problem of the allocator is built once as a :class:`Quadratic
 
 with P stored as its upper triangle. A builder then only rewrites values in place (q, lb, ub each step; the
 values of P and A when G or a failure changes); the pattern never changes, so OSQP is set up once and then
-updated (DESIGN.md §4). The same data feed the cvxpy reference (``reference.py``): one builder, two back ends.
+updated (``docs/design.md`` §4). The same data feed every back end, which all follow :class:`QPBackend`: OSQP
+here, HiGHS for the LPs (``highs.py``), Lemke's method on the LCP form (``lcp.py``) and the cvxpy + Clarabel
+reference (``reference.py``). One builder, several back ends, never a second formulation.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import Protocol
 
 import numpy as np
 import osqp
+import osqp.ext_builtin as osqp_ext
 from scipy import sparse
 
 from mpca.schemas.contract import SolveStatus
@@ -133,6 +137,20 @@ class QPSolution:
     objective: float
 
 
+class QPBackend(Protocol):
+    """What a QP back end does for a builder: set up on a problem's pattern, then solve it as its values change."""
+
+    def prepare(self, qp: QuadraticProgram) -> None:
+        """Set up on ``qp`` now if not yet done (factorisations, models), so the next solve pays no set-up."""
+
+    def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
+        """Push the new vectors (and matrix values if ``matrices_changed``) and solve, warm where it can."""
+
+    def update_settings(self, **settings) -> None:
+        """Change settings between solves (the deadline monitor's ``time_limit``); unknown ones are ignored
+        by back ends that have no such setting."""
+
+
 @dataclass(frozen=True)
 class OsqpSettings:
     """OSQP settings for the step path. Each field goes to OSQP under its own name, so OSQP itself refuses
@@ -168,23 +186,28 @@ _OSQP_STATUS = {
 
 class OsqpSolver:
     """OSQP back end: set up on the first solve, then only updated (vectors always, matrix values on request),
-    warm-started from its own last solution."""
+    warm-started from its own last solution.
+
+    It drives OSQP's compiled solver (``osqp.ext_builtin``, the layer under OSQP's Python wrapper) directly: the
+    wrapper's ``update``/``solve`` keep a copy for derivatives and rebuild the result object each call, about
+    0.1 ms per solve here (measured), a third of a whole step."""
 
     def __init__(self, settings: OsqpSettings = OsqpSettings()):
         self.settings = settings
-        self._osqp: osqp.OSQP | None = None
-        self._overrides: dict = {}   # settings changed before setup
+        self._solver = None
+        self._settings = osqp_ext.OSQPSettings()
+        osqp_ext.osqp_set_default_settings(self._settings)
+        for f in fields(settings):   # OSQP's own settings object refuses a name it does not know
+            setattr(self._settings, f.name, getattr(settings, f.name))
 
     def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
         """Solve, after pushing the new vectors (and matrix values if ``matrices_changed``).
 
         OSQP starts from its previous primal and dual solution. We measured that better than the previous
         solution shifted one step along the horizon (target QP: 10 iterations against 25, closed loop T2-6)."""
-        if self._osqp is None:
-            self.setup(qp)
+        if self._solver is None:
+            self.prepare(qp)
         else:
-            # The extension's own update/solve: the Python wrapper's copies and bookkeeping (for derivatives,
-            # which we never take) cost more than the update itself at this size.
             self._solver.update_data_vec(q=qp.q, l=qp.lb, u=qp.ub)
             if matrices_changed:
                 self._solver.update_data_mat(P_x=qp.P.data, P_i=None, A_x=qp.A.data, A_i=None)
@@ -196,20 +219,19 @@ class OsqpSolver:
             status = SolveStatus.FAILED
         return QPSolution(z=z, y=y, status=status, iterations=int(info.iter), objective=float(info.obj_val))
 
-    def setup(self, qp: QuadraticProgram) -> None:
-        """Set OSQP up on ``qp`` now (otherwise the first solve does): scaling and the first factorisation."""
-        self._osqp = osqp.OSQP()
-        settings = {f.name: getattr(self.settings, f.name) for f in fields(self.settings)}
-        self._osqp.setup(qp.P, qp.q, qp.A, qp.lb, qp.ub, **(settings | self._overrides))
-        self._solver = self._osqp._solver
-
-    @property
-    def is_set_up(self) -> bool:
-        return self._osqp is not None
+    def prepare(self, qp: QuadraticProgram) -> None:
+        """Set OSQP up on ``qp`` (scaling and the first factorisation) unless it already is."""
+        if self._solver is not None:
+            return
+        m, n = qp.A.shape
+        self._solver = osqp_ext.OSQPSolver(osqp_ext.CSC(qp.P.astype(float)), qp.q.astype(float),
+                                           osqp_ext.CSC(qp.A.astype(float)), np.maximum(qp.lb, -INFINITY),
+                                           np.minimum(qp.ub, INFINITY), m, n, self._settings)
+        self._solver.update_rho(self.settings.rho)   # as OSQP's wrapper does after set-up
 
     def update_settings(self, **settings) -> None:
         """Change settings between solves (e.g. ``time_limit``, ``max_iter`` from the deadline monitor)."""
-        if self._osqp is None:
-            self._overrides.update(settings)
-        else:
-            self._osqp.update_settings(**settings)
+        for name, value in settings.items():
+            setattr(self._settings, name, value)
+        if self._solver is not None:
+            self._solver.update_settings(self._settings)

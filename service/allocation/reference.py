@@ -17,7 +17,14 @@ _FINITE = INFINITY / 10
 
 
 class ReferenceSolver:
-    """Solve a QuadraticProgram with an accurate interior-point method (Clarabel through cvxpy)."""
+    """A :class:`~mpca.service.allocation.qp.QPBackend` for offline verification: an accurate interior-point
+    method (Clarabel through cvxpy), from scratch each solve."""
+
+    def prepare(self, qp: QuadraticProgram) -> None:
+        """Nothing to set up: each solve builds the cvxpy problem anew from the same data."""
+
+    def update_settings(self, **settings) -> None:
+        """Time and iteration limits do not apply to the offline reference."""
 
     def solve(self, qp: QuadraticProgram, matrices_changed: bool = True) -> QPSolution:
         """Solve from scratch to 1e-10 (``matrices_changed`` is accepted and ignored)."""

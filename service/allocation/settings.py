@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, fields, replace
 from enum import Enum
 
+from mpca.schemas.contract import HORIZON_STEPS, SAMPLE_PERIOD_S
+
 from .qp import OsqpSettings
 
 
@@ -22,7 +24,7 @@ class PreferredInput(str, Enum):
 class MOICSettings:
     """MOIC, eq. 5: ``min ‖y_des − Gδ‖₁ + λ‖W_p(δ − δ_p)‖₁`` over the rate-limited box."""
 
-    lam: float = 0.01                 # λ, relative weight of the secondary objective (DESIGN.md §4)
+    lam: float = 0.01                 # λ, relative weight of the secondary objective (docs/design.md §4)
     preferred_weight: float = 1.0     # W_p = preferred_weight·I
 
 
@@ -82,8 +84,8 @@ class LcpSettings:
 class MPCASettings:
     """MPCA: horizon, sample time and the two stages' settings."""
 
-    horizon: int = 10                      # N (paper §IV)
-    dt_s: float = 0.02                     # T_s (paper §IV)
+    horizon: int = HORIZON_STEPS           # N (paper §IV)
+    dt_s: float = SAMPLE_PERIOD_S          # T_s (paper §IV)
     effectiveness_refresh_change: float = 1e-3  # refresh the QP matrices when ‖G − G_used‖/‖G_used‖ exceeds this
     # (G moves ~1e-5 per step in the closed loop, measured: the matrices refresh every ~100 steps, and a
     # refactorisation is the largest single cost of a step. The unallocated acceleration uses the current G.)
@@ -108,8 +110,8 @@ class PinvSettings:
                                              # free surfaces cannot meet the demand (G_free without full row rank)
     input_weights: tuple = ()                # W_u = diag(·) on (δ − δ_p), one per surface, per rad; () = I
     redistribute: bool = True                # False: clip once (PX4's plain pseudo-inverse)
-    redistribution_passes: int = 5           # re-solves after the first, each fixing the surfaces that saturated
-                                             # (each fixes one more at least: m − 1 passes are always enough)
+    redistribution_passes: int = 5           # re-solves after the first, each fixing the one surface furthest
+                                             # beyond its limit (m − 1 passes are always enough)
 
 
 @dataclass(frozen=True)
@@ -141,8 +143,6 @@ def settings_from_mapping(cls, values: dict):
                 raise ValueError(f"{cls.__name__}.{name} = {value!r}: expected a table of "
                                  f"{type(current).__name__} settings")
             kwargs[name] = settings_from_mapping(type(current), value)
-        elif isinstance(current, Enum):
-            kwargs[name] = type(current)(value)
-        else:
+        else:   # an Enum field takes its value or its member, a number its own type
             kwargs[name] = type(current)(value)
     return replace(base, **kwargs)

@@ -7,7 +7,7 @@ import numpy as np
 
 from .effectiveness import FailureSet, apply_failures, validate_failure
 from .limits import saturation_flags
-from mpca.schemas.contract import AllocationResult, Demand, Failure
+from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Demand, Failure
 
 
 def rate_limited_box(previous: np.ndarray, lower: np.ndarray, upper: np.ndarray, rate_max: np.ndarray,
@@ -20,12 +20,12 @@ def rate_limited_box(previous: np.ndarray, lower: np.ndarray, upper: np.ndarray,
 
 
 class StaticAllocator:
-    """MOIC's interface for a static allocator: ``step(demand)``, ``set_failure``, ``reset(command=None)``.
-    Subclasses implement ``_allocate(g, y, preferred, box_lower, box_upper) -> (δ, status, iterations)``."""
+    """An :class:`~mpca.service.allocation.method.AllocationMethod` for a static allocator. Subclasses implement
+    ``_allocate(g, y, preferred, box_lower, box_upper) -> (δ, status, iterations)``."""
 
     method = "static"
 
-    def __init__(self, vehicle, dt_s: float = 0.02):
+    def __init__(self, vehicle, dt_s: float = SAMPLE_PERIOD_S):
         self.vehicle = vehicle
         self.dt_s = dt_s
         self.failures = FailureSet()
@@ -38,6 +38,20 @@ class StaticAllocator:
     def reset(self, command: np.ndarray | None = None) -> None:
         """Forget the past: the next step's rate limits start from ``command`` (default: preferred)."""
         self.previous_command = (self.vehicle.preferred_rad if command is None else np.asarray(command)).copy()
+
+    def follow(self, command_rad: np.ndarray) -> None:
+        """Another method answered: the next step's rate box starts from the command that was sent."""
+        self.previous_command = np.array(command_rad, dtype=float)
+
+    def prepare(self) -> None:
+        """Nothing to prepare beyond what the first step builds (a few microseconds)."""
+
+    def set_time_limit(self, seconds: float | None) -> None:
+        """A static allocation ends in a bounded number of iterations; no time limit applies."""
+
+    def diagnostics(self) -> tuple[None, None]:
+        """A static allocator plans nothing ahead."""
+        return None, None
 
     def step(self, demand: Demand) -> AllocationResult:
         v = self.vehicle

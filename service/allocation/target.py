@@ -26,7 +26,7 @@ Readings of the paper:
 - eq. 13's last two rows are printed with y_max, y_min; they bound the state trajectory (F x^r + G u^r ∈ X),
   so they are the tightened state limits here (positions and rates), softened by x^s.
 - the paper stacks the horizon backwards (x_{k+N} first); here it runs forward.
-- indexing (DESIGN.md §4): u^r_0 is sent at k and first moves the surfaces at k+1, so preview step i is met by
+- indexing (docs/design.md §4): u^r_0 is sent at k and first moves the surfaces at k+1, so preview step i is met by
   x^r_i; the demand at k itself can no longer be met by this command.
 - Δ of eq. 13 is ``tightening_fraction`` times each limit's range, so a locked surface's ±0.05 deg band is
   tightened in proportion and never vanishes.

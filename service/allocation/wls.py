@@ -26,10 +26,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .pinv import diagonal_weights
-from .static import StaticAllocator
+from .pinv import WeightedStatic
 from .settings import WLSSettings
-from mpca.schemas.contract import SolveStatus
+from mpca.schemas.contract import SAMPLE_PERIOD_S, SolveStatus
 
 
 def wls_active_set(A: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray, start: np.ndarray,
@@ -69,16 +68,13 @@ def wls_active_set(A: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.nd
     return delta, working, max_iterations, False
 
 
-class WLS(StaticAllocator):
+class WLS(WeightedStatic):
     """Active-set weighted least squares (module docstring), warm-started from the previous working set."""
 
     method = "wls"
 
-    def __init__(self, vehicle, settings: WLSSettings = WLSSettings(), dt_s: float = 0.02):
-        super().__init__(vehicle, dt_s)
-        self.settings = settings
-        self.w_v = diagonal_weights(settings.output_weights, 3, "output_weights")
-        self.w_u = diagonal_weights(settings.input_weights, vehicle.m, "input_weights")
+    def __init__(self, vehicle, settings: WLSSettings = WLSSettings(), dt_s: float = SAMPLE_PERIOD_S):
+        super().__init__(vehicle, settings, dt_s)
         if not settings.gamma > 0:
             raise ValueError(f"gamma {settings.gamma}: must be > 0 (the problem must stay strictly convex)")
         if settings.max_iterations < 1:

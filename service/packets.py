@@ -1,0 +1,99 @@
+"""The daemon's per-packet logic without a transport (``docs/design.md`` §5, §7): bytes in, outcomes and bytes out.
+
+:class:`PacketServer` parses a demand packet with the one wire parser, hands the demand to the
+:class:`~mpca.service.monitor.StepMonitor` and encodes the answer; failure packets reconfigure the monitor. Bad
+input of any kind is counted by cause and logged at most once per cause per second (:class:`RateLimitedLog`); the
+last good command stays in force. The simulator's in-process wire link runs exactly this, so a lockstep run over
+a transport and one through the wire link give the same commands.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+from mpca.schemas import wire
+from mpca.schemas.contract import RejectCause, StatusFlags
+
+from .monitor import StepMonitor
+
+log = logging.getLogger("mpca.allocator")
+
+
+class RateLimitedLog:
+    """One log line per cause per second at most; the rest are counted and summarised."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 1.0, clock=time.monotonic):
+        self.logger, self.interval_s, self.clock = logger, interval_s, clock
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, cause: str, message: str) -> None:
+        now = self.clock()
+        if now - self._last.get(cause, -math.inf) >= self.interval_s:
+            extra = self._suppressed.pop(cause, 0)
+            self.logger.warning("%s%s", message, f" ({extra} more like it since the last report)" if extra else "")
+            self._last[cause] = now
+        else:
+            self._suppressed[cause] = self._suppressed.get(cause, 0) + 1
+
+
+class PacketServer:
+    """Bytes in, outcomes and bytes out: the daemon's per-packet logic without transport, so that the
+    in-process wire link of the simulator runs exactly what the daemon runs."""
+
+    def __init__(self, monitor: StepMonitor):
+        self.monitor, self.m = monitor, monitor.vehicle.m
+        self.log = RateLimitedLog(log)
+
+    def demand(self, data: bytes, arrival_s: float):
+        """Parse, check and allocate one demand packet; None when it is rejected (counted and logged)."""
+        try:
+            packet = wire.decode_demand(wire.parse_packet(data), self.m)
+        except wire.WireError as err:
+            cause = RejectCause(int(err.cause))
+            self.monitor.reject(cause, is_demand=True)
+            self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
+            return None
+        self.last_packet = packet
+        started = time.perf_counter()
+        outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
+                                    lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec)
+        if outcome is None:
+            cause, reason = self.monitor.rejection
+            self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {reason}")
+        elif outcome.flags & StatusFlags.DEADLINE_MISS:
+            self.log.warning("step:DEADLINE_MISS", f"deadline miss at sequence {outcome.sequence}: "
+                             f"{outcome.compute_time_s * 1e3:.1f} ms ({(started - arrival_s) * 1e3:.1f} ms queued), "
+                             f"answered by {outcome.method.name}")
+        return outcome
+
+    def failure(self, data: bytes) -> None:
+        """Parse and apply a failure packet (counted and logged when rejected)."""
+        try:
+            for message in wire.parse_packet(data):
+                _, failure = wire.decode_failure(message, self.m)
+                self.monitor.set_failure(failure)
+                log.warning("failure reported: surface %d (%s) %s", failure.surface,
+                            self.monitor.vehicle.surfaces[failure.surface].name, failure.kind.name)
+        except wire.WireError as err:
+            cause = RejectCause(int(err.cause))
+            self.monitor.reject(cause, is_demand=False)
+            self.log.warning(f"failure:{cause.name}", f"failure report rejected ({cause.name}): {err}")
+
+    @staticmethod
+    def commands_packet(outcome) -> bytes:
+        return wire.encode_commands(wire.CommandsReport(
+            time_usec=outcome.time_usec, run_id=outcome.run_id, sequence=outcome.sequence,
+            command_rad=tuple(outcome.command_rad), unallocated=tuple(outcome.unallocated),
+            saturation=tuple(int(x) for x in outcome.saturation), method=int(outcome.method),
+            status_flags=int(outcome.flags), iterations=min(outcome.iterations, 0xFFFF),
+            compute_time_us=int(outcome.compute_time_s * 1e6)))
+
+    def status_packet(self) -> bytes:
+        c, (p50, p99) = self.monitor.counters, self.monitor.compute_percentiles_us()
+        return wire.encode_status(wire.StatusReport(
+            time_usec=int(time.time() * 1e6), steps=c.steps, received=c.received, answered=c.answered,
+            rejected=c.rejected, rejected_by_cause=tuple(c.rejected_by_cause), deadline_misses=c.deadline_misses,
+            fallbacks=c.fallbacks, stale_holds=c.stale_holds, compute_p50_us=p50, compute_p99_us=p99,
+            failure_mask=self.monitor.failure_mask, method=int(self.monitor.primary_method)))

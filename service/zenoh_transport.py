@@ -1,0 +1,66 @@
+"""The daemon on Zenoh (``docs/design.md`` §5): ``mpca/<id>/{demand,failure}`` in, ``mpca/<id>/{surfaces,status}``
+out, the liveliness token ``mpca/<id>/alive/allocator`` (declared last: ready to serve) and the queryable
+``mpca/<id>/config`` (the loaded vehicle and settings as JSON). Sessions come from ``zenoh_session``.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+from mpca.schemas import keys
+
+
+class ZenohTransport:
+    """One vehicle id's allocator on a Zenoh session; ``start(daemon)`` hands it an ``AllocatorDaemon``."""
+
+    def __init__(self, session, vehicle_id: str, config_json: dict | None = None):
+        self.session, self.vehicle_id = session, keys.validate_vehicle_id(vehicle_id)
+        self.config_json = config_json or {}
+        self._declared: list = []
+
+    def describe(self) -> str:
+        return f"Zenoh mpca/{self.vehicle_id}/*"
+
+    def start(self, daemon) -> None:
+        self.daemon, s, vid = daemon, self.session, self.vehicle_id
+        self._surfaces = s.declare_publisher(keys.surfaces(vid))
+        self._status = s.declare_publisher(keys.status(vid))
+        self._declared += [
+            s.declare_subscriber(keys.demand(vid), self._on_demand),
+            s.declare_subscriber(keys.failure(vid), self._on_failure),
+            s.declare_queryable(keys.config(vid), self._on_config_query),
+            self._surfaces, self._status,
+        ]
+        self._declared.append(s.liveliness().declare_token(keys.alive_allocator(vid)))
+
+    def stop(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:   # the session may already be closed: nothing left to undeclare
+                pass
+
+    def _on_demand(self, sample) -> None:
+        self.daemon.submit_demand(sample.payload.to_bytes(), time.perf_counter(), self.publish_commands)
+
+    def _on_failure(self, sample) -> None:
+        data = sample.payload.to_bytes()
+
+        def apply() -> None:
+            """Apply, then publish a status at once: its failure mask confirms the reconfiguration (a lockstep
+            simulator waits for it, so failures and demands stay in order across the two topics)."""
+            self.daemon.server.failure(data)
+            self.publish_status(self.daemon.server.status_packet())
+
+        self.daemon.submit_call(apply)
+
+    def _on_config_query(self, query) -> None:
+        query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))
+
+    def publish_commands(self, outcome) -> None:
+        self._surfaces.put(self.daemon.server.commands_packet(outcome))
+
+    publish_stale = publish_commands
+
+    def publish_status(self, packet: bytes) -> None:
+        self._status.put(packet)
