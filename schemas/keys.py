@@ -9,6 +9,7 @@ One allocator serves one vehicle id; many run side by side under one router::
     mpca/<id>/alive/allocator   liveliness token of the allocator
     mpca/<id>/alive/sim         liveliness token of the simulator
     mpca/<id>/config            queryable: loaded vehicle and settings as JSON
+    mpca/<id>/timing            queryable: where the recent steps' time went, per stage, as JSON
 
 Samples on the data keys carry whole MAVLink 2 frames (see :mod:`mpca.schemas.wire`).
 """
@@ -77,6 +78,11 @@ def config(vehicle_id: str) -> str:
 def all_keys(vehicle_id: str) -> dict[str, str]:
     """Every key of one vehicle, by name (for logs and ``--help`` texts)."""
     return {f.__name__: f(vehicle_id) for f in (demand, failure, surfaces, status, alive_allocator, alive_sim, config)}
+
+
+def timing(vehicle_id: str) -> str:
+    """Queryable answering with the recent steps' stage times as JSON: ``mpca/<id>/timing``."""
+    return _key(vehicle_id, "timing")
 
 
 def recording_id(run_id: int) -> str:

@@ -6851,22 +6851,22 @@ class MAVLink_mpca_allocator_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_MPCA_ALLOCATOR_STATUS
     msgname = "MPCA_ALLOCATOR_STATUS"
-    fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method"]
-    ordered_fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method"]
-    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t"]
+    fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method", "stage_p50_us", "stage_p99_us"]
+    ordered_fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method", "stage_p50_us", "stage_p99_us"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "uint32_t", "uint32_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {"method": "MPCA_METHOD"}
-    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "compute_p50_us": "us", "compute_p99_us": "us"}
-    native_format = bytearray(b"<QIIIIIIIIIIBB")
-    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]
-    lengths = [1, 1, 1, 1, 1, 8, 1, 1, 1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0, 8, 0, 0, 0, 0, 0, 0, 0]
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "compute_p50_us": "us", "compute_p99_us": "us", "stage_p50_us": "us", "stage_p99_us": "us"}
+    native_format = bytearray(b"<QIIIIIIIIIIBBII")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14]
+    lengths = [1, 1, 1, 1, 1, 8, 1, 1, 1, 1, 1, 1, 1, 4, 4]
+    array_lengths = [0, 0, 0, 0, 0, 8, 0, 0, 0, 0, 0, 0, 0, 4, 4]
     crc_extra = 110
-    unpacker = struct.Struct("<QIIII8IIIIIIBB")
+    unpacker = struct.Struct("<QIIII8IIIIIIBB4I4I")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int):
+    def __init__(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0)):
         MAVLink_message.__init__(self, MAVLink_mpca_allocator_status_message.id, MAVLink_mpca_allocator_status_message.msgname)
         self._fieldnames = MAVLink_mpca_allocator_status_message.fieldnames
         self._instance_field = MAVLink_mpca_allocator_status_message.instance_field
@@ -6884,9 +6884,11 @@ class MAVLink_mpca_allocator_status_message(MAVLink_message):
         self.compute_p99_us = compute_p99_us
         self.failure_mask = failure_mask
         self.method = method
+        self.stage_p50_us = stage_p50_us
+        self.stage_p99_us = stage_p99_us
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.steps, self.received, self.answered, self.rejected, self.rejected_by_cause[0], self.rejected_by_cause[1], self.rejected_by_cause[2], self.rejected_by_cause[3], self.rejected_by_cause[4], self.rejected_by_cause[5], self.rejected_by_cause[6], self.rejected_by_cause[7], self.deadline_misses, self.fallbacks, self.stale_holds, self.compute_p50_us, self.compute_p99_us, self.failure_mask, self.method), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.steps, self.received, self.answered, self.rejected, self.rejected_by_cause[0], self.rejected_by_cause[1], self.rejected_by_cause[2], self.rejected_by_cause[3], self.rejected_by_cause[4], self.rejected_by_cause[5], self.rejected_by_cause[6], self.rejected_by_cause[7], self.deadline_misses, self.fallbacks, self.stale_holds, self.compute_p50_us, self.compute_p99_us, self.failure_mask, self.method, self.stage_p50_us[0], self.stage_p50_us[1], self.stage_p50_us[2], self.stage_p50_us[3], self.stage_p99_us[0], self.stage_p99_us[1], self.stage_p99_us[2], self.stage_p99_us[3]), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17737,7 +17739,7 @@ class MAVLink(object):
         """
         self.send(self.mpca_surface_commands_encode(time_usec, run_id, sequence, surface_count, command, unallocated, saturation, method, status_flags, iterations, compute_time_us), force_mavlink1=force_mavlink1)
 
-    def mpca_allocator_status_encode(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int) -> MAVLink_mpca_allocator_status_message:
+    def mpca_allocator_status_encode(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0)) -> MAVLink_mpca_allocator_status_message:
         """
         Allocator health, at 5 Hz. Counters are cumulative since the allocator
         started; received = answered + rejected.
@@ -17755,11 +17757,13 @@ class MAVLink(object):
         compute_p99_us            : 99th-percentile compute time over the recent window. [us] (type:uint32_t)
         failure_mask              : Bit j set: surface j has a failure in force. (type:uint8_t)
         method                    : Configured method. (type:uint8_t, values:MPCA_METHOD)
+        stage_p50_us              : Median time of each stage of a step over the recent window: decode (arrival to a checked demand), allocate, encode, publish. [us] (type:uint32_t)
+        stage_p99_us              : 99th percentile of the same stages. [us] (type:uint32_t)
 
         """
-        return MAVLink_mpca_allocator_status_message(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method)
+        return MAVLink_mpca_allocator_status_message(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method, stage_p50_us, stage_p99_us)
 
-    def mpca_allocator_status_send(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, force_mavlink1: bool = False) -> None:
+    def mpca_allocator_status_send(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0), force_mavlink1: bool = False) -> None:
         """
         Allocator health, at 5 Hz. Counters are cumulative since the allocator
         started; received = answered + rejected.
@@ -17777,9 +17781,11 @@ class MAVLink(object):
         compute_p99_us            : 99th-percentile compute time over the recent window. [us] (type:uint32_t)
         failure_mask              : Bit j set: surface j has a failure in force. (type:uint8_t)
         method                    : Configured method. (type:uint8_t, values:MPCA_METHOD)
+        stage_p50_us              : Median time of each stage of a step over the recent window: decode (arrival to a checked demand), allocate, encode, publish. [us] (type:uint32_t)
+        stage_p99_us              : 99th percentile of the same stages. [us] (type:uint32_t)
 
         """
-        self.send(self.mpca_allocator_status_encode(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method), force_mavlink1=force_mavlink1)
+        self.send(self.mpca_allocator_status_encode(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method, stage_p50_us, stage_p99_us), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

@@ -177,6 +177,9 @@
       <field type="uint32_t" name="compute_p99_us" units="us">99th-percentile compute time over the recent window.</field>
       <field type="uint8_t" name="failure_mask">Bit j set: surface j has a failure in force.</field>
       <field type="uint8_t" name="method" enum="MPCA_METHOD">Configured method.</field>
+      <extensions/>
+      <field type="uint32_t[4]" name="stage_p50_us" units="us">Median time of each stage of a step over the recent window: decode (arrival to a checked demand), allocate, encode, publish.</field>
+      <field type="uint32_t[4]" name="stage_p99_us" units="us">99th percentile of the same stages.</field>
     </message>
   </messages>
 </mavlink>

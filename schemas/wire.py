@@ -34,6 +34,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from . import frames
 from . import mavlink_mpca as mav
 from .contract import (AXES, MAX_PREVIEW_STEPS, MAX_SURFACES, AllocationResult, Demand, Failure, FailureKind,
                        Method, RejectCause, SolveStatus, StatusFlags)
@@ -110,6 +111,9 @@ def parse_packet(data: bytes) -> list[MAVLinkMessage]:
     data = bytes(data)
     if not data:
         raise WireError(RejectCause.INCOMPLETE, "empty packet")
+    fast = frames.parse(data)   # the dialect's own well-formed frames; anything else takes pymavlink's path
+    if fast is not None:
+        return fast
     parser = _new_parser()
     try:
         messages = parser.parse_buffer(data) or []
@@ -144,10 +148,12 @@ def classify(messages: Sequence[MAVLinkMessage]) -> PacketKind:
 
 # ---------------------------------------------------------------------------------------------- helpers
 
-def _packer(sysid: int, compid: int, seq: int) -> mav.MAVLink:
-    packer = mav.MAVLink(None, srcSystem=sysid, srcComponent=compid)
-    packer.seq = seq & 0xFF
-    return packer
+def _sim_frame(message, seq: int) -> bytes:
+    return frames.pack(message, seq, SIM_SYSID, SIM_COMPID)
+
+
+def _allocator_frame(message, seq: int) -> bytes:
+    return frames.pack(message, seq, ALLOCATOR_SYSID, ALLOCATOR_COMPID)
 
 
 def _check_uint(name: str, value: int, bits: int) -> int:
@@ -177,12 +183,12 @@ def _expect(message: MAVLinkMessage, msg_id: int) -> None:
 
 
 def _finite(name: str, values: Iterable[float]) -> None:
-    if not all(math.isfinite(v) for v in values):
+    if not all(map(math.isfinite, values)):
         raise WireError(RejectCause.NOT_FINITE, f"{name} has a NaN or infinite value")
 
 
 def _zero_padding(name: str, values: Sequence[float], used: int) -> None:
-    if any(v != 0 for v in values[used:]):
+    if any(values[used:]):
         raise WireError(RejectCause.BAD_DIMENSION, f"{name}: unused entries {used}.. must be 0 (wrong stride?)")
 
 
@@ -229,50 +235,59 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
         raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW_STEPS}, got {preview.shape}")
     p32 = _f32(preview, preview.shape, "preview")
     flags = (DemandFlags.NEW_RUN if new_run else DemandFlags.NONE) | (DemandFlags.LOCKSTEP if lockstep else 0)
-    packer = _packer(SIM_SYSID, SIM_COMPID, seq)
-    frames = [mav.MAVLink_mpca_effectiveness_message(t_us, run, seq, m, th32.tolist(),
-                                                     _padded(g32, AXES, MAX_SURFACES)).pack(packer)]
+    parts = [_sim_frame(mav.MAVLink_mpca_effectiveness_message(t_us, run, seq, m, th32.tolist(),
+                                                               _padded(g32, AXES, MAX_SURFACES)), seq)]
     if demand.actuator_state is not None:
         x32 = _f32(demand.actuator_state, (2 * m,), "actuator_state")
         position, rate = _padded(x32[None, :m], 1, MAX_SURFACES), _padded(x32[None, m:], 1, MAX_SURFACES)
-        frames.append(mav.MAVLink_mpca_actuator_state_message(t_us, run, seq, m, position, rate).pack(packer))
+        parts.append(_sim_frame(mav.MAVLink_mpca_actuator_state_message(t_us, run, seq, m, position, rate), seq))
         flags |= DemandFlags.HAS_ACTUATOR_STATE
-    frames.append(mav.MAVLink_mpca_demand_message(t_us, run, seq, int(flags), p32.shape[0], y32.tolist(),
-                                                  _padded(p32, MAX_PREVIEW_STEPS, AXES)).pack(packer))
-    return b"".join(frames)
+    parts.append(_sim_frame(mav.MAVLink_mpca_demand_message(t_us, run, seq, int(flags), p32.shape[0], y32.tolist(),
+                                                            _padded(p32, MAX_PREVIEW_STEPS, AXES)), seq))
+    return b"".join(parts)
 
 
 _DEMAND_FLAGS_ALL = sum(int(flag) for flag in DemandFlags)
 
 
-def _bundle_parts(messages: Sequence[MAVLinkMessage]):
-    by_id: dict[int, MAVLinkMessage] = {}
+def _name(msg_id: int) -> str:
+    return mav.mavlink_map[msg_id].msgname
+
+
+def _bundle_of_messages(messages: Sequence[MAVLinkMessage]) -> dict:
+    """The bundle's parts by message id, as records (pymavlink's messages: the general path)."""
+    bundle = {}
     for msg in messages:
         msg_id = msg.get_msgId()
         if msg_id not in _BUNDLE_IDS:
             raise WireError(RejectCause.OTHER, f"{msg.get_type()} in a demand bundle")
-        if msg_id in by_id:
+        if msg_id in bundle:
             raise WireError(RejectCause.OTHER, f"{msg.get_type()} twice in a demand bundle")
-        by_id[msg_id] = msg
-    eff = by_id.get(mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS)
-    act = by_id.get(mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE)
-    dem = by_id.get(mav.MAVLINK_MSG_ID_MPCA_DEMAND)
+        bundle[msg_id] = frames.record_of(msg)
+    return bundle
+
+
+def _bundle_parts(bundle: dict):
+    eff = bundle.get(mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS)
+    act = bundle.get(mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE)
+    dem = bundle.get(mav.MAVLINK_MSG_ID_MPCA_DEMAND)
     if eff is None or dem is None:
         missing = [n for n, x in (("MPCA_EFFECTIVENESS", eff), ("MPCA_DEMAND", dem)) if x is None]
         raise WireError(RejectCause.INCOMPLETE, f"demand bundle without {' and '.join(missing)}")
-    if dem.flags & ~_DEMAND_FLAGS_ALL:
-        raise WireError(RejectCause.OTHER, f"unknown demand flag bits 0x{dem.flags:02x}")
-    has_state = bool(dem.flags & DemandFlags.HAS_ACTUATOR_STATE)
+    flags = dem["flags"]
+    if flags & ~_DEMAND_FLAGS_ALL:
+        raise WireError(RejectCause.OTHER, f"unknown demand flag bits 0x{flags:02x}")
+    has_state = bool(flags & _HAS_STATE)
     if has_state and act is None:
         raise WireError(RejectCause.INCOMPLETE, "HAS_ACTUATOR_STATE set but no MPCA_ACTUATOR_STATE in the bundle")
     if act is not None and not has_state:
         raise WireError(RejectCause.OTHER, "MPCA_ACTUATOR_STATE in the bundle but HAS_ACTUATOR_STATE not set")
-    for part in (eff, act):
-        if part is not None and (part.run_id, part.sequence, part.time_usec) != (dem.run_id, dem.sequence,
-                                                                                  dem.time_usec):
+    stamp = (dem["run_id"], dem["sequence"], dem["time_usec"])
+    for msg_id, part in ((mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, eff), (mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE, act)):
+        if part is not None and (part["run_id"], part["sequence"], part["time_usec"]) != stamp:
             raise WireError(RejectCause.INCOMPLETE,
-                            f"{part.get_type()} is for run {part.run_id} step {part.sequence} t={part.time_usec} us, "
-                            f"MPCA_DEMAND for run {dem.run_id} step {dem.sequence} t={dem.time_usec} us")
+                            f"{_name(msg_id)} is for run {part['run_id']} step {part['sequence']} t={part['time_usec']} us, "
+                            f"MPCA_DEMAND for run {stamp[0]} step {stamp[1]} t={stamp[2]} us")
     return eff, act, dem
 
 
@@ -283,37 +298,66 @@ def decode_demand(messages: Sequence[MAVLinkMessage], m: int) -> DemandPacket:
     different run/sequence/time), BAD_DIMENSION (surface_count != m, preview_count > 10, non-zero padding),
     NOT_FINITE (NaN/inf anywhere in the bundle), OTHER (foreign or duplicate messages, unknown flag bits).
     """
-    m = _check_m(m)
-    eff, act, dem = _bundle_parts(messages)
-    for part in (eff, act):
-        if part is not None and part.surface_count != m:
+    return _demand(_bundle_of_messages(messages), _check_m(m))
+
+
+def is_demand_bundle(data: bytes) -> bool:
+    """Whether ``data`` is well-formed frames of the demand bundle's messages only (each at most once)."""
+    parts = frames.split(bytes(data))
+    return parts is not None and _bundle_ids_ok(parts)
+
+
+def _bundle_ids_ok(parts) -> bool:
+    ids = [msg_id for msg_id, _, _ in parts]
+    return len(set(ids)) == len(ids) and all(msg_id in _BUNDLE_IDS for msg_id in ids)
+
+
+def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
+    """:func:`decode_demand` of :func:`parse_packet` of ``data``, with the same verdicts, reading well-formed
+    bundles straight from their bytes (``frames.split``): the daemon's path for every demand."""
+    parts = frames.split(bytes(data))
+    if parts is None or not _bundle_ids_ok(parts):
+        return decode_demand(parse_packet(data), m)
+    return _demand({msg_id: frames.record(msg_id, payload) for msg_id, _, payload in parts}, _check_m(m))
+
+
+def _demand(bundle: dict, m: int) -> DemandPacket:
+    eff, act, dem = _bundle_parts(bundle)
+    for msg_id, part in ((mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, eff), (mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE, act)):
+        if part is not None and part["surface_count"] != m:
             raise WireError(RejectCause.BAD_DIMENSION,
-                            f"{part.get_type()}.surface_count = {part.surface_count}, the vehicle has {m}")
-    n = dem.preview_count
+                            f"{_name(msg_id)}.surface_count = {part['surface_count']}, the vehicle has {m}")
+    n = dem["preview_count"]
     if n > MAX_PREVIEW_STEPS:
         raise WireError(RejectCause.BAD_DIMENSION, f"preview_count = {n} > {MAX_PREVIEW_STEPS}")
-    _finite("theta", eff.theta)
-    _finite("effectiveness", eff.effectiveness)
-    _finite("y_des", dem.y_des)
-    _finite("preview", dem.preview)
+    _finite("theta", eff["theta"])
+    _finite("effectiveness", eff["effectiveness"])
+    _finite("y_des", dem["y_des"])
+    _finite("preview", dem["preview"])
     if act is not None:
-        _finite("actuator position", act.position)
-        _finite("actuator rate", act.rate)
-    g_full = np.array(eff.effectiveness, dtype=np.float64).reshape(AXES, MAX_SURFACES)
-    if np.any(g_full[:, m:]):
+        _finite("actuator position", act["position"])
+        _finite("actuator rate", act["rate"])
+    g = eff["effectiveness"]
+    if any(any(g[row * MAX_SURFACES + m:(row + 1) * MAX_SURFACES]) for row in range(AXES)):
         raise WireError(RejectCause.BAD_DIMENSION, f"effectiveness columns {m}..7 must be 0 (wrong stride?)")
-    _zero_padding("preview", dem.preview, AXES * n)
-    state = None
+    _zero_padding("preview", dem["preview"], AXES * n)
+    state = ()
     if act is not None:
-        _zero_padding("actuator position", act.position, m)
-        _zero_padding("actuator rate", act.rate, m)
-        state = np.array(list(act.position[:m]) + list(act.rate[:m]), dtype=np.float64)
-    preview = np.array(dem.preview[: AXES * n], dtype=np.float64).reshape(n, AXES) if n else None
-    demand = Demand(y_des=np.array(dem.y_des, dtype=np.float64), effectiveness=g_full[:, :m].copy(),
-                    preview=preview, actuator_state=state, sequence=dem.sequence)
-    return DemandPacket(run_id=dem.run_id, sequence=dem.sequence, time_usec=dem.time_usec,
-                        new_run=bool(dem.flags & DemandFlags.NEW_RUN), theta=tuple(float(v) for v in eff.theta),
-                        demand=demand, lockstep=bool(dem.flags & DemandFlags.LOCKSTEP))
+        _zero_padding("actuator position", act["position"], m)
+        _zero_padding("actuator rate", act["rate"], m)
+        state = act["position"][:m] + act["rate"][:m]
+    values = np.array(dem["y_des"] + g + dem["preview"][:AXES * n] + state)   # one array; the parts are views
+    cut = AXES + AXES * MAX_SURFACES
+    demand = Demand(y_des=values[:AXES], effectiveness=values[AXES:cut].reshape(AXES, MAX_SURFACES)[:, :m],
+                    preview=values[cut:cut + AXES * n].reshape(n, AXES) if n else None,
+                    actuator_state=values[cut + AXES * n:] if act is not None else None, sequence=dem["sequence"])
+    flags = dem["flags"]
+    return DemandPacket(run_id=dem["run_id"], sequence=dem["sequence"], time_usec=dem["time_usec"],
+                        new_run=bool(flags & _NEW_RUN), theta=tuple(eff["theta"]), demand=demand,
+                        lockstep=bool(flags & _LOCKSTEP))
+
+
+_NEW_RUN, _LOCKSTEP, _HAS_STATE = int(DemandFlags.NEW_RUN), int(DemandFlags.LOCKSTEP), int(DemandFlags.HAS_ACTUATOR_STATE)
 
 
 # ---------------------------------------------------------------------------------------------- failure
@@ -325,7 +369,7 @@ def encode_failure(failure: Failure, *, run_id: int, time_usec: int, link_seq: i
     values = _f32([failure.position_rad, failure.loss_fraction], (2,), "position_rad/loss_fraction").tolist()
     msg = mav.MAVLink_mpca_failure_message(_check_uint("time_usec", time_usec, 64), _check_uint("run_id", run_id, 32),
                                            surface, kind, values[0], values[1])
-    return msg.pack(_packer(SIM_SYSID, SIM_COMPID, link_seq))
+    return _sim_frame(msg, link_seq)
 
 
 def decode_failure(message: MAVLinkMessage, m: int) -> tuple[int, Failure]:
@@ -379,23 +423,36 @@ class CommandsReport:
 
 
 def encode_commands(report: CommandsReport) -> bytes:
-    """One MPCA_SURFACE_COMMANDS frame (sent by the allocator)."""
-    cmd = np.asarray(report.command_rad, dtype=np.float64)
-    m = cmd.shape[0] if cmd.ndim == 1 else 0
+    """One MPCA_SURFACE_COMMANDS frame (sent by the allocator): after every answered demand, so it is written
+    straight into the frame (``frames.pack_fields``) with only the checks the wire needs."""
+    command = [float(v) for v in report.command_rad]
+    m = len(command)
     if not 1 <= m <= MAX_SURFACES:
-        raise ValueError(f"command_rad must be (m,) with 1 <= m <= {MAX_SURFACES}, got {cmd.shape}")
-    sat = np.asarray(report.saturation)
-    if sat.shape != (m,) or np.any((sat < 0) | (sat > 15)):
-        raise ValueError(f"saturation must be (m,) = ({m},) of Saturation bits 0..15, got {sat!r}")
+        raise ValueError(f"command_rad must be (m,) with 1 <= m <= {MAX_SURFACES}, got {m} values")
+    saturation = [int(s) for s in report.saturation]
+    if len(saturation) != m or not all(0 <= s <= 15 for s in saturation):
+        raise ValueError(f"saturation must be (m,) = ({m},) of Saturation bits 0..15, got {saturation!r}")
+    unallocated = [float(v) for v in report.unallocated]
+    if len(unallocated) != AXES:
+        raise ValueError(f"unallocated must have shape ({AXES},), got {len(unallocated)} values")
     seq = _check_uint("sequence", report.sequence, 32)
-    msg = mav.MAVLink_mpca_surface_commands_message(
-        _check_uint("time_usec", report.time_usec, 64), _check_uint("run_id", report.run_id, 32), seq, m,
-        _padded(_f32(cmd, (m,), "command_rad")[None, :], 1, MAX_SURFACES),
-        _f32(report.unallocated, (AXES,), "unallocated").tolist(),
-        [int(s) for s in sat] + [0] * (MAX_SURFACES - m), int(Method(report.method)),
-        _check_uint("status_flags", int(report.status_flags), 16), _check_uint("iterations", report.iterations, 16),
-        _check_uint("compute_time_us", report.compute_time_us, 32))
-    return msg.pack(_packer(ALLOCATOR_SYSID, ALLOCATOR_COMPID, seq))
+    fields = {"time_usec": _check_uint("time_usec", report.time_usec, 64),
+              "run_id": _check_uint("run_id", report.run_id, 32), "sequence": seq, "surface_count": m,
+              "command": _float32(command) + [0.0] * (MAX_SURFACES - m), "unallocated": _float32(unallocated),
+              "saturation": saturation + [0] * (MAX_SURFACES - m), "method": int(Method(report.method)),
+              "status_flags": _check_uint("status_flags", int(report.status_flags), 16),
+              "iterations": _check_uint("iterations", report.iterations, 16),
+              "compute_time_us": _check_uint("compute_time_us", report.compute_time_us, 32)}
+    return frames.pack_fields(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS, fields, seq, ALLOCATOR_SYSID,
+                              ALLOCATOR_COMPID)
+
+
+def _float32(values: list[float]) -> list[float]:
+    """Values beyond float32's range as ±inf (what the wire can carry; the receiver rejects them)."""
+    return [v if -_F32_MAX <= v <= _F32_MAX or v != v else math.copysign(math.inf, v) for v in values]
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def decode_commands(message: MAVLinkMessage, m: int | None = None) -> CommandsReport:
@@ -429,6 +486,9 @@ def decode_commands(message: MAVLinkMessage, m: int | None = None) -> CommandsRe
 
 # ---------------------------------------------------------------------------------------------- status
 
+STAGES = ("decode", "allocate", "encode", "publish")   # the stages of a step the status times
+
+
 @dataclass(frozen=True)
 class StatusReport:
     """Allocator health (MPCA_ALLOCATOR_STATUS); counters cumulative, received = answered + rejected."""
@@ -446,6 +506,8 @@ class StatusReport:
     compute_p99_us: int = 0
     failure_mask: int = 0          # bit j: surface j failed
     method: Method = Method.MPCA   # configured method
+    stage_p50_us: tuple[int, ...] = (0,) * 4   # decode, allocate, encode, publish (wire.STAGES)
+    stage_p99_us: tuple[int, ...] = (0,) * 4
 
 
 _STATUS_COUNTERS = ("steps", "received", "answered", "rejected", "deadline_misses", "fallbacks", "stale_holds",
@@ -462,8 +524,9 @@ def encode_status(report: StatusReport, *, link_seq: int = 0) -> bytes:
         time_usec=_check_uint("time_usec", report.time_usec, 64),
         rejected_by_cause=[_check_uint("rejected_by_cause", c, 32) for c in by_cause],
         failure_mask=_check_uint("failure_mask", report.failure_mask, 8), method=int(Method(report.method)),
-        **counters)
-    return msg.pack(_packer(ALLOCATOR_SYSID, ALLOCATOR_COMPID, link_seq))
+        stage_p50_us=[_check_uint("stage_p50_us", v, 32) for v in report.stage_p50_us],
+        stage_p99_us=[_check_uint("stage_p99_us", v, 32) for v in report.stage_p99_us], **counters)
+    return _allocator_frame(msg, link_seq)
 
 
 def decode_status(message: MAVLinkMessage) -> StatusReport:
@@ -475,4 +538,5 @@ def decode_status(message: MAVLinkMessage) -> StatusReport:
         raise WireError(RejectCause.OTHER, f"unknown method {message.method}") from None
     return StatusReport(time_usec=message.time_usec, rejected_by_cause=tuple(message.rejected_by_cause),
                         failure_mask=message.failure_mask, method=method,
+                        stage_p50_us=tuple(message.stage_p50_us), stage_p99_us=tuple(message.stage_p99_us),
                         **{name: getattr(message, name) for name in _STATUS_COUNTERS})

@@ -12,6 +12,7 @@ from dataclasses import replace
 
 from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 
+from . import realtime
 from .allocation.settings import MPCASettings, TrackingSolver
 from .allocator import METHOD_LABELS
 from .daemon import AllocatorDaemon, config_document
@@ -74,6 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--inject-delay-ms", type=float, default=0.0,
                    help="testing: make the primary this many ms slower per step (default: 0)")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    realtime.add_arguments(p)
     return p
 
 
@@ -137,8 +139,8 @@ def _daemon(args, cleanup: contextlib.ExitStack) -> tuple[AllocatorDaemon, list]
     if not args.budget_ms > 0:
         raise UsageError(f"--budget-ms {args.budget_ms}: must be > 0")
     vehicle = _vehicle(args)
-    chain = _chain(args, vehicle)
-    transports = _transports(args, vehicle, chain, cleanup)
+    monitor = StepMonitor(vehicle, lambda: _chain(args, vehicle), budget_s=args.budget_ms / 1e3)
+    transports = _transports(args, vehicle, monitor.chain, cleanup)
     telemetry = None
     if args.rerun != "off":
         try:
@@ -146,7 +148,6 @@ def _daemon(args, cleanup: contextlib.ExitStack) -> tuple[AllocatorDaemon, list]
             telemetry = DaemonTelemetry(args.rerun)
         except ValueError as err:
             raise UsageError(str(err)) from None
-    monitor = StepMonitor(vehicle, chain, budget_s=args.budget_ms / 1e3)
     return AllocatorDaemon(monitor, telemetry=telemetry), transports
 
 
@@ -158,6 +159,10 @@ def main(argv=None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     with contextlib.ExitStack() as cleanup:
         try:
+            try:
+                realtime.apply(args)   # before any session or thread: they inherit it
+            except ValueError as err:
+                raise UsageError(str(err)) from None
             daemon, transports = _daemon(args, cleanup)
             stop = threading.Event()
             for sig in (signal.SIGINT, signal.SIGTERM):

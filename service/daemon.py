@@ -14,13 +14,12 @@ import gc
 import json
 import logging
 import math
-import queue
 import threading
 import time
 
 import numpy as np
 
-from mpca.schemas.contract import SAMPLE_PERIOD_S, RejectCause
+from mpca.schemas.contract import SAMPLE_PERIOD_S
 
 from .monitor import STALE_PERIODS, StepMonitor
 from .packets import PacketServer
@@ -28,69 +27,80 @@ from .packets import PacketServer
 log = logging.getLogger("mpca.allocator")
 
 STATUS_PERIOD_S = 0.2      # allocator status at 5 Hz
-QUEUE_DEPTH = 64           # demand packets waiting; beyond this the oldest is dropped (and counted)
-GC_EVERY_STEPS = 50        # a young-generation collection while idle, every this many steps
+GC_EVERY_STEPS = 50        # a young-generation collection after the answer, every this many steps
 
 
 class AllocatorDaemon:
-    """One vehicle's allocator service: one step thread behind any number of transports.
+    """One vehicle's allocator service behind any number of transports.
 
-    Transports (:class:`ZenohTransport`, ``mpca.service.mavlink_endpoint.MavlinkEndpoint``) hand demand packets
-    to :meth:`submit_demand` with a ``reply(outcome)`` callable, and anything that must touch the allocators
-    (a failure report) to :meth:`submit_call`; both only queue and return. The step thread runs the calls
-    first, then the demand, and replies on the transport the demand came from. Each transport also gets the
-    5 Hz status (``publish_status(packet)``) and the STALE holds (``publish_stale(outcome)``).
+    A transport (``ZenohTransport``, ``MavlinkEndpoint``) calls :meth:`serve_demand` from the thread that received
+    the packet, with a ``reply(outcome, packet)`` callable: the step runs right there and the answer goes back before the
+    call returns, so no thread has to be woken between arrival and answer. Anything else that touches the
+    allocators (a failure report, a command) goes through :meth:`run`. One lock orders them: a failure reported
+    before a demand applies to it. A watchdog thread publishes the 5 Hz status and, with no demand for
+    ``STALE_PERIODS`` periods, holds the last command and publishes it flagged STALE once a period.
+
+    The collector is frozen after the warm-up (what set-up made is never scanned again) and runs only right
+    after an answer is out, a young-generation pass every ``GC_EVERY_STEPS`` steps.
     """
 
     def __init__(self, monitor: StepMonitor, period_s: float = SAMPLE_PERIOD_S, telemetry=None):
         self.monitor, self.period_s, self.telemetry = monitor, period_s, telemetry
         self.server = PacketServer(monitor)
         self.transports: list = []
-        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_DEPTH)
-        self._calls: queue.SimpleQueue = queue.SimpleQueue()   # never bounded, never dropped
-        self._enqueue_lock = threading.Lock()
+        self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._steps_since_gc = 0
         self.last_demand_s: float | None = None
-        self.dropped = 0
+        self._stale_published_s: float | None = None
 
     # -- what transports call (from their own threads) ----------------------------------------------
-    def submit_demand(self, data: bytes, arrival_s: float, reply) -> None:
-        self._enqueue(("demand", data, arrival_s, reply))
+    def serve_demand(self, data: bytes, arrival_s: float, reply) -> None:
+        """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
+        is rejected), timing each stage."""
+        with self._lock:
+            self.last_demand_s, self._stale_published_s = arrival_s, None
+            server = self.server
+            outcome = server.demand(data, arrival_s)
+            if outcome is not None:
+                answered = time.perf_counter()
+                packet = server.commands_packet(outcome)
+                encoded = time.perf_counter()
+                reply(outcome, packet)
+                server.stages.add(arrival_s, server.decoded_s, answered, encoded, time.perf_counter())
+            self._after_step(outcome)
 
-    def submit_call(self, call) -> None:
-        """Run ``call()`` on the step thread before the next demand (failure reports: they are never dropped)."""
-        self._calls.put(call)
-        try:
-            self._queue.put_nowait(("wake", b"", 0.0, None))
-        except queue.Full:   # the step thread is busy and runs the calls before its next demand
-            pass
+    def run(self, call):
+        """``call()`` under the step lock (failure reports, commands), and its result."""
+        with self._lock:
+            return call()
 
-    def _enqueue(self, item) -> None:
-        with self._enqueue_lock:   # transports call back from several threads
-            while True:
-                try:
-                    self._queue.put_nowait(item)
-                    return
-                except queue.Full:   # keep the newest: a stale demand is worth less than a fresh one
-                    try:
-                        dropped = self._queue.get_nowait()
-                    except queue.Empty:
-                        continue
-                    if dropped[0] == "demand":
-                        self.monitor.reject(RejectCause.OTHER, is_demand=True)
-                        self.dropped += 1
-                        self.server.log.warning("demand:DROPPED", f"demand queue full ({QUEUE_DEPTH}): the "
-                                                 "oldest demand was dropped, counted as rejected (OTHER)")
+    def _after_step(self, outcome) -> None:
+        """What may wait until the answer is out: the telemetry row and, now and then, a young collection."""
+        if outcome is not None and self.telemetry is not None:
+            self._log_step(outcome)
+        self._steps_since_gc += 1
+        if self._steps_since_gc >= GC_EVERY_STEPS:
+            gc.collect(0)
+            self._steps_since_gc = 0
+
+    def timing(self) -> dict:
+        """The recent steps' stage percentiles (µs) and the monitor's compute percentiles: the timing query."""
+        p50, p99 = self.monitor.compute_percentiles_us()
+        return self.server.stages.summary() | {"compute_p50_us": p50, "compute_p99_us": p99}
 
     # -- life cycle -----------------------------------------------------------------------------------
     def start(self, transports) -> None:
-        """Warm up, start the threads, then the transports (each announces itself when ready)."""
+        """Warm up, freeze the collector, start the watchdog, then the transports (each announces itself)."""
         self.monitor.warm_up()
-        for target in (self._step_loop, self._status_loop):
-            thread = threading.Thread(target=target, name=target.__name__, daemon=True)
-            thread.start()
-            self._threads.append(thread)
+        self.monitor.make_spare()    # the second run's chain, ready before the first demand
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        thread = threading.Thread(target=self._watch, name="watchdog", daemon=True)
+        thread.start()
+        self._threads.append(thread)
         for transport in transports:
             transport.start(self)
             self.transports.append(transport)
@@ -98,57 +108,49 @@ class AllocatorDaemon:
                  self.monitor.budget_s * 1e3, ", ".join(t.describe() for t in self.transports))
 
     def stop(self) -> None:
-        """Stop the step and status threads first, then the transports (nothing publishes on a closed one)."""
+        """Stop the watchdog, then the transports (nothing publishes on a closed one), under the step lock."""
         self._stop.set()
         for thread in self._threads:
             thread.join(timeout=2.0)
-        for transport in self.transports:
-            transport.stop()
+        with self._lock:
+            for transport in self.transports:
+                transport.stop()
+        gc.enable()
         if self.telemetry is not None:
             self.telemetry.close()
         c = self.monitor.counters
         log.info("stopped: %d steps, %d received, %d answered, %d rejected, %d deadline misses, %d fallbacks",
                  c.steps, c.received, c.answered, c.rejected, c.deadline_misses, c.fallbacks)
 
-    # -- the step thread ----------------------------------------------------------------------------
-    def _run_calls(self) -> None:
-        while not self._calls.empty():
-            self._calls.get()()
+    # -- the watchdog ---------------------------------------------------------------------------------
+    def _watch(self) -> None:
+        next_status = time.perf_counter() + STATUS_PERIOD_S
+        while not self._stop.wait(self.period_s):
+            now = time.perf_counter()
+            with self._lock:
+                went_stale = self._hold_if_stale(now)
+                if now >= next_status:
+                    next_status += STATUS_PERIOD_S
+                    packet = self.server.status_packet()
+                    for transport in self.transports:
+                        transport.publish_status(packet)
+            if went_stale:   # the run has ended or paused: set the next run's solvers up now, outside the lock
+                self.monitor.make_spare()
 
-    def _step_loop(self) -> None:
-        gc.disable()   # the step path allocates; collections happen only while idle
-        steps_since_gc = 0
-        stale_published_at = None
-        while not self._stop.is_set():
-            self._run_calls()
-            try:
-                kind, data, arrival, reply = self._queue.get(timeout=self.period_s)
-            except queue.Empty:
-                gc.collect(0)
-                steps_since_gc = 0
-                now = time.perf_counter()
-                if self.last_demand_s is not None and now - self.last_demand_s > STALE_PERIODS * self.period_s:
-                    if stale_published_at is None or now - stale_published_at >= self.period_s:
-                        if stale_published_at is None:
-                            log.warning("no demand for %d periods: holding the last command (STALE)", STALE_PERIODS)
-                        outcome = self.monitor.stale(now)
-                        for transport in self.transports:
-                            transport.publish_stale(outcome)
-                        stale_published_at = now
-                continue
-            if kind == "demand":
-                self._run_calls()   # a failure reported before this demand applies to it
-                self.last_demand_s, stale_published_at = arrival, None
-                outcome = self.server.demand(data, arrival)
-                if outcome is not None:
-                    reply(outcome)
-                    if self.telemetry is not None:   # after the command is out
-                        self._log_step(outcome)
-                steps_since_gc += 1
-            if steps_since_gc >= GC_EVERY_STEPS and self._queue.empty():
-                gc.collect(0)
-                steps_since_gc = 0
-        gc.enable()
+    def _hold_if_stale(self, now: float) -> bool:
+        """Publish the STALE hold when it is due; True the first time (the run just went stale)."""
+        if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s:
+            return False
+        if self._stale_published_s is not None and now - self._stale_published_s < 0.999 * self.period_s:
+            return False
+        first = self._stale_published_s is None
+        if first:
+            log.warning("no demand for %d periods: holding the last command (STALE)", STALE_PERIODS)
+        outcome = self.monitor.stale(now)
+        for transport in self.transports:
+            transport.publish_stale(outcome)
+        self._stale_published_s = now
+        return first
 
     def _log_step(self, outcome) -> None:
         """Hand the step's demand, preview and the primary's own plan one step ahead to the Rerun telemetry."""
@@ -159,12 +161,6 @@ class AllocatorDaemon:
         iterations = (outcome.iterations, 0) if iterations is None else iterations
         self.telemetry.step(outcome.run_id, outcome.time_usec, outcome.sequence, demand.y_des, preview_1, target_1,
                             iterations, outcome.compute_time_s, outcome.method.name)
-
-    def _status_loop(self) -> None:
-        while not self._stop.wait(STATUS_PERIOD_S):
-            packet = self.server.status_packet()
-            for transport in self.transports:
-                transport.publish_status(packet)
 
 
 def config_document(vehicle, vehicle_id: str, method: str, budget_s: float, settings) -> dict:

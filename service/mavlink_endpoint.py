@@ -93,7 +93,6 @@ class MavlinkEndpoint:
         self._stop = threading.Event()
         self.peer: tuple[str, int] | None = None
         self.last_command = vehicle.preferred_rad.copy()
-        self.last_position = vehicle.preferred_rad.copy()   # from the latest measured actuator state
         self.refused_unsigned = 0
         self._threads: list[threading.Thread] = []
 
@@ -132,13 +131,15 @@ class MavlinkEndpoint:
         with self._send_lock:
             return message.pack(self._packer)
 
-    def _reply_to(self, peer, lockstep: bool):
-        def reply(outcome) -> None:
+    def _reply_to(self, peer):
+        def reply(outcome, packet: bytes) -> None:
+            """The answer on the step thread; the demand's own packet gives the lockstep flag."""
+            demand_packet = self.daemon.server.last_packet
             self.last_command = np.asarray(outcome.command_rad, dtype=float)
             controls = normalised(outcome.command_rad, self._lower, self._upper, 16)
             hil = mav.MAVLink_hil_actuator_controls_message(
-                outcome.time_usec, controls, 0, mav.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if lockstep else 0)
-            self._send(self.daemon.server.commands_packet(outcome) + self._frame(hil), peer)
+                outcome.time_usec, controls, 0, mav.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if demand_packet.lockstep else 0)
+            self._send(packet + self._frame(hil), peer)
         return reply
 
     def publish_stale(self, outcome) -> None:
@@ -181,36 +182,33 @@ class MavlinkEndpoint:
 
     def _dispatch(self, data: bytes, peer, arrival_s: float) -> None:
         server = self.daemon.server
+        if wire.is_demand_bundle(data):   # the common case, read once, straight from the bytes
+            self.daemon.serve_demand(data, arrival_s, self._reply_to(peer))
+            return
         try:
             messages = wire.parse_packet(data)
             kind = wire.classify(messages)
         except wire.WireError as err:   # garbage on the only input there is: counted as a rejected demand
             cause = RejectCause(int(err.cause))
-            self.daemon.submit_call(lambda: server.monitor.reject(cause, is_demand=True))
+            self.daemon.run(lambda: server.monitor.reject(cause, is_demand=True))
             server.log.warning(f"mavlink:{cause.name}", f"datagram from {peer} rejected ({cause.name}): {err}")
             return
-        if kind == wire.PacketKind.DEMAND:
-            try:
-                if messages[-1].flags & wire.DemandFlags.HAS_ACTUATOR_STATE and len(messages) == 3:
-                    self.last_position = np.asarray(messages[1].position[:self.vehicle.m], dtype=float)
-            except (AttributeError, IndexError):
-                pass
-            lockstep = bool(getattr(messages[-1], "flags", 0) & wire.DemandFlags.LOCKSTEP)
-            self.daemon.submit_demand(data, arrival_s, self._reply_to(peer, lockstep))
+        if kind == wire.PacketKind.DEMAND:   # a bundle the daemon will check and reject or answer
+            self.daemon.serve_demand(data, arrival_s, self._reply_to(peer))
         elif kind == wire.PacketKind.FAILURE or any(m.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG for m in messages):
             if self._signature_refused(data):
                 self.refused_unsigned += 1
-                self.daemon.submit_call(lambda: server.monitor.reject(RejectCause.OTHER, is_demand=False))
+                self.daemon.run(lambda: server.monitor.reject(RejectCause.OTHER, is_demand=False))
                 server.log.warning("mavlink:unsigned", f"unsigned or badly signed command from {peer} refused")
                 for message in messages:
                     if message.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG:
                         self._ack(message, mav.MAV_RESULT_DENIED, peer)
                 return
             if kind == wire.PacketKind.FAILURE:
-                self.daemon.submit_call(lambda: (server.failure(data), self._send(server.status_packet(), peer)))
+                self.daemon.run(lambda: (server.failure(data), self._send(server.status_packet(), peer)))
             for message in messages:
                 if message.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG:
-                    self.daemon.submit_call(lambda message=message: self._command(message, peer))
+                    self.daemon.run(lambda: self._command(message, peer))
         # other standard messages (a ground tool's HEARTBEAT, say) are heard and ignored
 
     def _ack(self, command, result: int, peer) -> None:
@@ -235,7 +233,7 @@ class MavlinkEndpoint:
             self._ack(command, mav.MAV_RESULT_DENIED, peer)
             return
         surface = int(instance) - 1
-        failure = Failure(surface, kinds[kind], position_rad=float(self.last_position[surface]),
+        failure = Failure(surface, kinds[kind], position_rad=float(self.daemon.server.last_position[surface]),
                           loss_fraction=1.0 if kinds[kind] == FailureKind.LOSS else 0.0)
         self.daemon.monitor.set_failure(failure)
         log.warning("failure injected over MAVLink: surface %d (%s) %s", surface, self.vehicle.surfaces[surface].name,

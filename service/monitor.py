@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -100,10 +101,17 @@ class StepOutcome:
 class StepMonitor:
     """A fallback chain for one vehicle, inside a time budget per step."""
 
-    def __init__(self, vehicle, chain: FallbackChain | None = None, budget_s: float = SAMPLE_PERIOD_S,
-                 clock=time.perf_counter):
+    def __init__(self, vehicle, chain: FallbackChain | Callable[[], FallbackChain] | None = None,
+                 budget_s: float = SAMPLE_PERIOD_S, clock=time.perf_counter):
+        """``chain``: the fallback chain, or a function that makes one (then every run starts on a fresh chain
+        made and set up in idle time, :meth:`make_spare`); None: ``FallbackChain.default(vehicle)``'s maker."""
         self.vehicle, self.budget_s, self.clock = vehicle, budget_s, clock
-        self.chain = FallbackChain.default(vehicle) if chain is None else chain
+        if chain is None:
+            chain = lambda: FallbackChain.default(vehicle)   # noqa: E731
+        self._make_chain = chain if callable(chain) else None
+        self.chain = chain() if callable(chain) else chain
+        self._spare: FallbackChain | None = None
+        self.failures: dict[int, Failure] = {}   # the failures in force, by surface
         self.counters = Counters()
         self.run_id: int | None = None
         self.last_sequence: int | None = None
@@ -130,17 +138,45 @@ class StepMonitor:
         """A failure report (already validated against the vehicle): every stage reconfigures."""
         for stage in self.chain.stages:
             stage.method.set_failure(failure)
+        if failure.kind == FailureKind.NONE:
+            self.failures.pop(failure.surface, None)
+        else:
+            self.failures[failure.surface] = failure
         bit = 1 << failure.surface
         self.failure_mask = self.failure_mask & ~bit if failure.kind == FailureKind.NONE else self.failure_mask | bit
 
     # -- the step -----------------------------------------------------------------------------------
     def _new_run(self, run_id: int) -> None:
         self.run_id, self.last_sequence = run_id, None
-        if not self._fresh:   # methods just reset and prepared (warm_up) need no second reset
-            for stage in self.chain.stages:
-                stage.method.reset()
+        if not self._fresh:   # a chain just warmed up and prepared needs no second start
+            self.chain = self._take_spare()
         self._fresh = False
         self.last_command = self.vehicle.preferred_rad.copy()
+
+    def _take_spare(self) -> FallbackChain:
+        """The chain for a new run: the spare made in idle time (or made now), with the failures in force.
+        Without a chain maker, the present chain reset."""
+        if self._make_chain is None:
+            for stage in self.chain.stages:
+                stage.method.reset()
+            return self.chain
+        spare, self._spare = self._spare, None
+        spare = self._prepared_chain() if spare is None else spare
+        for failure in self.failures.values():
+            for stage in spare.stages:
+                stage.method.set_failure(failure)
+        return spare
+
+    def _prepared_chain(self) -> FallbackChain:
+        chain = self._make_chain()
+        self._warm(chain)
+        return chain
+
+    def make_spare(self) -> None:
+        """Make and set up the next run's chain now, in idle time (the daemon calls it outside the step lock,
+        when a run has gone stale), so that the first demand of the next run pays no solver set-up."""
+        if self._make_chain is not None and self._spare is None:
+            self._spare = self._prepared_chain()
 
     def step(self, demand: Demand, run_id: int, sequence: int, arrival_s: float, lockstep: bool = False,
              new_run: bool = False, time_usec: int = 0) -> StepOutcome | None:
@@ -206,18 +242,21 @@ class StepMonitor:
         return result, method, flags
 
     def warm_up(self) -> None:
-        """One step of each stage on the vehicle's own trim demand, then a clean slate with the solvers set up:
-        the first real demand finds the code paths, caches and libraries warm (the first ever step costs ~5 ms
-        more)."""
+        """Warm the chain (:meth:`_warm`) and start with a clean slate: the first real demand finds the code paths,
+        caches and libraries warm (the first ever step costs ~5 ms more) and the solvers set up."""
+        self._warm(self.chain)
+        self.run_id, self.last_sequence, self._fresh = None, None, True
+        self.counters = Counters()
+
+    def _warm(self, chain: FallbackChain) -> None:
+        """One step of each stage on the vehicle's own trim demand, a reset, and the solvers set up: every run
+        starts from this same state."""
         g = self.vehicle.effectiveness()
         demand = Demand(y_des=g @ self.vehicle.preferred_rad, effectiveness=g)
-        for stage in self.chain.stages:
+        for stage in chain.stages:
             stage.method.step(demand)
-        self._new_run(0)
-        for stage in self.chain.stages:
+            stage.method.reset()
             stage.method.prepare()
-        self.run_id, self._fresh = None, True
-        self.counters = Counters()
 
     def _hold(self, demand: Demand) -> AllocationResult:
         g = demand.effectiveness

@@ -11,6 +11,9 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections import deque
+
+import numpy as np
 
 from mpca.schemas import wire
 from mpca.schemas.contract import RejectCause, StatusFlags
@@ -38,6 +41,32 @@ class RateLimitedLog:
             self._suppressed[cause] = self._suppressed.get(cause, 0) + 1
 
 
+class StageTimes:
+    """How long each stage of the recent steps took (``wire.STAGES``: decode, allocate, encode, publish)."""
+
+    def __init__(self, keep: int = 500):
+        self.samples: deque = deque(maxlen=keep)   # the last 10 s at 50 Hz
+
+    def add(self, arrival_s: float, decoded_s: float, answered_s: float, encoded_s: float, published_s: float):
+        self.samples.append((decoded_s - arrival_s, answered_s - decoded_s, encoded_s - answered_s,
+                             published_s - encoded_s))
+
+    def percentiles_us(self, q: float) -> tuple[int, ...]:
+        if not self.samples:
+            return (0,) * len(wire.STAGES)
+        return tuple(int(v * 1e6) for v in np.percentile(np.array(self.samples), q, axis=0))
+
+    def summary(self) -> dict:
+        """Per stage: p50, p99, p99.9 and max over the window, in µs (the daemon's timing query)."""
+        if not self.samples:
+            return {"steps": 0}
+        values = np.array(self.samples) * 1e6
+        stages = {name: {"p50_us": float(np.percentile(column, 50)), "p99_us": float(np.percentile(column, 99)),
+                         "p999_us": float(np.percentile(column, 99.9)), "max_us": float(column.max())}
+                  for name, column in zip(wire.STAGES, values.T)}
+        return {"steps": len(self.samples), "stages": stages}
+
+
 class PacketServer:
     """Bytes in, outcomes and bytes out: the daemon's per-packet logic without transport, so that the
     in-process wire link of the simulator runs exactly what the daemon runs."""
@@ -45,17 +74,25 @@ class PacketServer:
     def __init__(self, monitor: StepMonitor):
         self.monitor, self.m = monitor, monitor.vehicle.m
         self.log = RateLimitedLog(log)
+        self.stages = StageTimes()
+        self.decoded_s = 0.0
+        self.last_packet = None
+        # where the surfaces were last measured, by any transport: a failure reported as "stuck where it is"
+        # (MAVLink's servo STUCK) locks the surface there
+        self.last_position = monitor.vehicle.preferred_rad.copy()
 
     def demand(self, data: bytes, arrival_s: float):
         """Parse, check and allocate one demand packet; None when it is rejected (counted and logged)."""
         try:
-            packet = wire.decode_demand(wire.parse_packet(data), self.m)
+            packet = wire.decode_demand_packet(data, self.m)
         except wire.WireError as err:
             cause = RejectCause(int(err.cause))
             self.monitor.reject(cause, is_demand=True)
             self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
             return None
-        self.last_packet = packet
+        self.last_packet, self.decoded_s = packet, time.perf_counter()
+        if packet.demand.actuator_state is not None:
+            self.last_position = packet.demand.actuator_state[:self.m].copy()
         started = time.perf_counter()
         outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
                                     lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec)

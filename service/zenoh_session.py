@@ -43,3 +43,13 @@ def open_session(mode: str = "peer", listen=(), connect=(), retry_s: float = 0.0
             if time.monotonic() >= deadline:
                 raise
             time.sleep(RETRY_INTERVAL_S)
+
+
+# Quality of service of the step path's streams, on both sides: not batched (express), at the highest priority,
+# and dropped rather than queued when a link backs up: a late demand or command is worth nothing, and a blocked
+# publisher would stall the step. Failure reports must arrive: they wait (BLOCK) at the same priority, so they
+# stay in order with the demands.
+STEP_STREAM = {"express": True, "priority": zenoh.Priority.REAL_TIME, "congestion_control": zenoh.CongestionControl.DROP}
+MUST_ARRIVE = {"express": True, "priority": zenoh.Priority.REAL_TIME, "congestion_control": zenoh.CongestionControl.BLOCK}
+STATUS_STREAM = {"express": True, "priority": zenoh.Priority.INTERACTIVE_HIGH,
+                 "congestion_control": zenoh.CongestionControl.DROP}

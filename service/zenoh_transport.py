@@ -9,6 +9,8 @@ import time
 
 from mpca.schemas import keys
 
+from .zenoh_session import STATUS_STREAM, STEP_STREAM
+
 
 class ZenohTransport:
     """One vehicle id's allocator on a Zenoh session; ``start(daemon)`` hands it an ``AllocatorDaemon``."""
@@ -23,12 +25,13 @@ class ZenohTransport:
 
     def start(self, daemon) -> None:
         self.daemon, s, vid = daemon, self.session, self.vehicle_id
-        self._surfaces = s.declare_publisher(keys.surfaces(vid))
-        self._status = s.declare_publisher(keys.status(vid))
+        self._surfaces = s.declare_publisher(keys.surfaces(vid), **STEP_STREAM)
+        self._status = s.declare_publisher(keys.status(vid), **STATUS_STREAM)
         self._declared += [
             s.declare_subscriber(keys.demand(vid), self._on_demand),
             s.declare_subscriber(keys.failure(vid), self._on_failure),
             s.declare_queryable(keys.config(vid), self._on_config_query),
+            s.declare_queryable(keys.timing(vid), self._on_timing_query),
             self._surfaces, self._status,
         ]
         self._declared.append(s.liveliness().declare_token(keys.alive_allocator(vid)))
@@ -41,7 +44,8 @@ class ZenohTransport:
                 pass
 
     def _on_demand(self, sample) -> None:
-        self.daemon.submit_demand(sample.payload.to_bytes(), time.perf_counter(), self.publish_commands)
+        arrival_s = time.perf_counter()
+        self.daemon.serve_demand(sample.payload.to_bytes(), arrival_s, self.publish_commands)
 
     def _on_failure(self, sample) -> None:
         data = sample.payload.to_bytes()
@@ -52,15 +56,21 @@ class ZenohTransport:
             self.daemon.server.failure(data)
             self.publish_status(self.daemon.server.status_packet())
 
-        self.daemon.submit_call(apply)
+        self.daemon.run(apply)
 
     def _on_config_query(self, query) -> None:
         query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))
 
-    def publish_commands(self, outcome) -> None:
-        self._surfaces.put(self.daemon.server.commands_packet(outcome))
+    def _on_timing_query(self, query) -> None:
+        """Where the time of the recent steps went, per stage (µs percentiles), and the monitor's compute times."""
+        timing = self.daemon.run(self.daemon.timing)
+        query.reply(keys.timing(self.vehicle_id), json.dumps(timing))
 
-    publish_stale = publish_commands
+    def publish_commands(self, outcome, packet: bytes) -> None:
+        self._surfaces.put(packet)
+
+    def publish_stale(self, outcome) -> None:
+        self._surfaces.put(self.daemon.server.commands_packet(outcome))
 
     def publish_status(self, packet: bytes) -> None:
         self._status.put(packet)

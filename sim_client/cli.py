@@ -33,10 +33,12 @@ from pathlib import Path
 
 from mpca.schemas.contract import SAMPLE_PERIOD_S
 from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError
+from mpca.service import realtime
 from mpca.service.allocation.settings import MPCASettings, TrackingSolver
 from mpca.service.zenoh_session import DEFAULT_ENDPOINT
 from mpca.sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from mpca.sim_client.rerun_sink import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
+from mpca.sim_client.transport_link import link_counts
 from mpca.sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
 
 PROG = "mpca-sim"
@@ -113,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "needs its binary and a display). Entity paths and panels: sim_client/telemetry_scene.py")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (it is shown on stderr only when stderr is a terminal)")
+    realtime.add_arguments(p)
     return p
 
 
@@ -226,13 +229,12 @@ def _connect(args, base, scenario, cleanup: contextlib.ExitStack):
 
 def format_link(link) -> str:
     """The transport's part of the summary: demand-to-command latency and what went wrong."""
-    import numpy as np
-    s = link.stats
-    lat = np.array(s.latencies_s) * 1e3 if s.latencies_s else np.zeros(1)
-    p50, p99 = np.percentile(lat, [50, 99])
-    return (f"link        {link.name} {link.clock}: demand->command p50 {p50:.3f} ms, p99 {p99:.3f} ms; "
-            f"{s.late} late, {s.lost} lost, {s.held_allocator_away} held while the allocator was away; "
-            f"allocator fallbacks {s.fallbacks}, deadline misses {s.deadline_misses}")
+    c = link_counts(link.stats)
+    latency = "no answer" if c["answered"] == 0 else \
+        f"p50 {c['latency_p50_ms']:.3f} ms, p99 {c['latency_p99_ms']:.3f} ms, max {c['latency_max_ms']:.3f} ms"
+    return (f"link        {link.name} {link.clock}: demand->command {latency}; {c['late']} late, {c['lost']} lost, "
+            f"{c['held_allocator_away']} held while the allocator was away; allocator fallbacks {c['fallbacks']}, "
+            f"deadline misses {c['deadline_misses']}")
 
 
 def _read(what: str, path, load):
@@ -283,6 +285,11 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.ExitStack() as cleanup:
         try:
             base, scenario = _load(args)
+            try:
+                for warning in realtime.apply(args):   # before any session or thread: they inherit it
+                    print(f"{PROG}: warning: {warning}", file=sys.stderr)
+            except ValueError as err:
+                raise UsageError(str(err)) from None
             link = _connect(args, base, scenario, cleanup)
             telemetry = _open_telemetry(args, base, scenario, link)
         except UsageError as err:
@@ -314,7 +321,9 @@ def _fly(args, base, scenario, link, telemetry) -> int:
         print(format_link(link))
     if args.json is not None:
         try:
-            args.json.write_text(json.dumps(rep.to_json(), indent=2, allow_nan=False) + "\n")
+            document = rep.to_json() | ({} if link is None else {"link": {"name": link.name, "clock": link.clock}
+                                                                          | link_counts(link.stats)})
+            args.json.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
         except OSError as err:
             print(f"{PROG}: error: cannot write {args.json}: {err.strerror or err}", file=sys.stderr)
             return 2

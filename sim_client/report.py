@@ -40,6 +40,7 @@ from mpca.service.allocator import METHOD_LABELS, Allocator
 from mpca.schemas.vehicle import Vehicle, load_vehicle
 from mpca.sim_client.loop import RunResult, run
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
+from mpca.sim_client.transport_link import LINK_HOLDS
 
 __all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
            "native_stdout_to_stderr", "deg", "finite_or_none"]
@@ -105,6 +106,7 @@ class RecordingLink:
         self.status: list[int] = []
         self.iterations: list[int] = []
         self.saturation: list[np.ndarray] = []
+        self.link_holds: dict[str, int] = {}   # steps the transport held the last command, by reason
 
     def step(self, demand: Demand) -> AllocationResult:
         if self.status:
@@ -112,6 +114,10 @@ class RecordingLink:
         else:  # solvers set up lazily on the first step (HiGHS prints its banner then)
             with native_stdout_to_stderr():
                 result = self.inner.step(demand)
+        if result.method in LINK_HOLDS:   # the transport held the last command: not the solver's doing
+            self.link_holds[result.method] = self.link_holds.get(result.method, 0) + 1
+            self.saturation.append(np.zeros(len(result.command_rad), dtype=np.uint8))
+            return result
         self.status.append(int(result.status))
         self.iterations.append(int(result.iterations))
         self.saturation.append(np.asarray(result.saturation, dtype=np.uint8))
@@ -125,7 +131,7 @@ class RecordingLink:
         counts = Counter(SolveStatus(s).name for s in self.status)
         its = np.asarray(self.iterations, dtype=float)
         solver = {"status_counts": dict(sorted(counts.items())),
-                  "held_steps": counts.get(SolveStatus.FAILED.name, 0),
+                  "held_steps": counts.get(SolveStatus.FAILED.name, 0), "link_holds": dict(self.link_holds),
                   "iterations_p50": finite_or_none(np.percentile(its, 50)) if its.size else None,
                   "iterations_max": int(its.max()) if its.size else None}
         m = len(surface_names)

@@ -26,6 +26,7 @@ log = logging.getLogger("mpca.sim")
 
 LOCKSTEP_TIMEOUT_S = 2.0   # lockstep: how long one command may take before the step counts as lost
 CLOCKS = ("lockstep", "realtime")
+LINK_HOLDS = ("late", "allocator_away")   # AllocationResult.method of a step the link held the last command
 
 
 @dataclass
@@ -33,6 +34,8 @@ class LinkStats:
     """What the link saw: latency from demand sent to command received, and what went wrong."""
 
     latencies_s: list[float] = field(default_factory=list)
+    encode_s: list[float] = field(default_factory=list)     # the demand bundle's encoding, before it is sent
+    wake_s: list[float] = field(default_factory=list)       # command received -> the loop running again
     late: int = 0              # realtime: no command within the period (last one held)
     late_steps: list[int] = field(default_factory=list)
     lost: int = 0              # lockstep: no command within LOCKSTEP_TIMEOUT_S
@@ -40,6 +43,16 @@ class LinkStats:
     allocator_losses: int = 0
     fallbacks: int = 0
     deadline_misses: int = 0
+
+
+def link_counts(stats: "LinkStats") -> dict:
+    """The link's counts and latency percentiles (ms) for a run's JSON: what went wrong on the way."""
+    latencies = np.asarray(stats.latencies_s) * 1e3
+    spread = {f"latency_{name}_ms": float(np.percentile(latencies, q)) if latencies.size else None
+              for name, q in (("p50", 50), ("p99", 99), ("p999", 99.9), ("max", 100))}
+    return {"late": stats.late, "lost": stats.lost, "fallbacks": stats.fallbacks,
+            "deadline_misses": stats.deadline_misses, "held_allocator_away": stats.held_allocator_away,
+            "allocator_losses": stats.allocator_losses, "answered": int(latencies.size)} | spread
 
 
 class TransportLink:
@@ -132,10 +145,12 @@ class TransportLink:
                 self._alive.wait(LOCKSTEP_TIMEOUT_S)
             if not self._alive.is_set():
                 return self._hold("allocator_away")
+        encoding = time.perf_counter()
         packet = wire.encode_demand(demand, run_id=self.run_id, sequence=self.sequence,
                                     time_usec=int(self.sequence * self.period_s * 1e6),
                                     new_run=self.sequence == 0, lockstep=self.clock == "lockstep")
         sent = time.perf_counter()
+        self.stats.encode_s.append(sent - encoding)
         deadline = sent + (LOCKSTEP_TIMEOUT_S if self.clock == "lockstep" else self.period_s)
         with self._reply:
             self.send_demand(packet)
@@ -153,6 +168,7 @@ class TransportLink:
                     return self._hold("late")
                 self._reply.wait(remaining)
         report, received = latest
+        self.stats.wake_s.append(time.perf_counter() - received)
         self.stats.latencies_s.append(received - sent)
         self.stats.fallbacks += bool(report.status_flags & wire.StatusFlags.FALLBACK)
         self.stats.deadline_misses += bool(report.status_flags & wire.StatusFlags.DEADLINE_MISS)

@@ -17,7 +17,7 @@ class WireLink:
 
     def __init__(self, vehicle, method: str = "mpca", budget_s: float = SAMPLE_PERIOD_S, run_id: int = 1):
         self.vehicle, self.run_id, self.sequence = vehicle, run_id, -1
-        self.server = PacketServer(StepMonitor(vehicle, FallbackChain.default(vehicle, method), budget_s))
+        self.server = PacketServer(StepMonitor(vehicle, lambda: FallbackChain.default(vehicle, method), budget_s))
         self.server.monitor.warm_up()   # as the daemon does before it serves
 
     def set_failure(self, failure: Failure) -> None:

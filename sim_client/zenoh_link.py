@@ -8,10 +8,10 @@ from __future__ import annotations
 import json
 
 from mpca.schemas import keys, wire
+from mpca.schemas.contract import SAMPLE_PERIOD_S
+from mpca.service.zenoh_session import MUST_ARRIVE, STEP_STREAM
 
 from .transport_link import TransportLink
-
-from mpca.schemas.contract import SAMPLE_PERIOD_S
 
 
 class ZenohLink(TransportLink):
@@ -19,12 +19,12 @@ class ZenohLink(TransportLink):
 
     name = "zenoh"
 
-    def __init__(self, session, vehicle, vehicle_id: str = "x40a", clock: str = "lockstep", period_s: float = SAMPLE_PERIOD_S,
-                 run_id: int | None = None):
+    def __init__(self, session, vehicle, vehicle_id: str = "x40a", clock: str = "lockstep",
+                 period_s: float = SAMPLE_PERIOD_S, run_id: int | None = None):
         super().__init__(vehicle, clock, period_s, run_id)
         self.session, self.vehicle_id = session, vehicle_id
-        self._publisher = session.declare_publisher(keys.demand(vehicle_id))
-        self._failure_publisher = session.declare_publisher(keys.failure(vehicle_id))
+        self._publisher = session.declare_publisher(keys.demand(vehicle_id), **STEP_STREAM)
+        self._failure_publisher = session.declare_publisher(keys.failure(vehicle_id), **MUST_ARRIVE)
         self._subscriber = session.declare_subscriber(keys.surfaces(vehicle_id), self._on_surfaces)
         self._status_subscriber = session.declare_subscriber(keys.status(vehicle_id), self._on_status)
         self._liveliness = session.liveliness().declare_subscriber(keys.alive_allocator(vehicle_id),

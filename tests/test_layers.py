@@ -2,10 +2,10 @@
 layers its row allows, and every project import goes through the ``mpca`` namespace.
 
     contract    mpca.schemas.contract, mpca.schemas.vehicle           (nothing of the project)
-    codec       mpca.schemas.wire, .mavlink_mpca, .keys, .generate    contract
+    codec       mpca.schemas.wire, .frames, .mavlink_mpca, .keys, .generate    contract
     allocation  mpca.service.allocation.*                             contract (pure: no I/O, no clocks)
     runtime     mpca.service.allocator, .monitor, .packets            contract, codec, allocation
-    transports  mpca.service.zenoh_session, .zenoh_transport, .mavlink_endpoint
+    transports  mpca.service.zenoh_session, .zenoh_transport, .mavlink_endpoint, .realtime
                                                                       contract, codec, runtime
     daemon      mpca.service.daemon, .cli, .telemetry                 everything below
     simulator   mpca.sim_client.*                                     everything below but the daemon
@@ -23,12 +23,14 @@ FOLDERS = {"schemas": "mpca.schemas", "service": "mpca.service", "sim_client": "
 
 LAYERS = {   # layer: (module prefixes, layers it may import besides its own)
     "contract": (("mpca.schemas.contract", "mpca.schemas.vehicle", "mpca.schemas"), ()),
-    "codec": (("mpca.schemas.wire", "mpca.schemas.mavlink_mpca", "mpca.schemas.keys", "mpca.schemas.generate"),
+    "codec": (("mpca.schemas.wire", "mpca.schemas.frames", "mpca.schemas.mavlink_mpca", "mpca.schemas.keys",
+               "mpca.schemas.generate"),
               ("contract",)),
     "allocation": (("mpca.service.allocation",), ("contract",)),
     "runtime": (("mpca.service.allocator", "mpca.service.monitor", "mpca.service.packets"),
                 ("contract", "codec", "allocation")),
-    "transports": (("mpca.service.zenoh_session", "mpca.service.zenoh_transport", "mpca.service.mavlink_endpoint"),
+    "transports": (("mpca.service.zenoh_session", "mpca.service.zenoh_transport", "mpca.service.mavlink_endpoint",
+                    "mpca.service.realtime"),
                    ("contract", "codec", "runtime")),
     "daemon": (("mpca.service.daemon", "mpca.service.cli", "mpca.service.telemetry", "mpca.service"),
                ("contract", "codec", "allocation", "runtime", "transports")),

@@ -63,7 +63,7 @@ def _array_lengths(cls):
 def test_payload_sizes_are_the_documented_ones():
     sizes = {name: message_class(name).unpacker.size for name in MPCA_MESSAGES}
     assert sizes == {"MPCA_EFFECTIVENESS": 125, "MPCA_ACTUATOR_STATE": 81, "MPCA_DEMAND": 150, "MPCA_FAILURE": 22,
-                     "MPCA_SURFACE_COMMANDS": 78, "MPCA_ALLOCATOR_STATUS": 78}
+                     "MPCA_SURFACE_COMMANDS": 78, "MPCA_ALLOCATOR_STATUS": 110}
 
 
 def test_message_ids_are_in_one_private_block_clear_of_every_shipped_dialect():

@@ -1,12 +1,21 @@
 #!/usr/bin/env python3
-"""Demand→command latency over Zenoh on loopback, lockstep and real time, beside the in-process step.
+"""Demand→command latency over Zenoh on loopback, lockstep and real time, where the time goes, under load.
 
 Starts ``mpca-allocator`` (a real process, peer to peer on 127.0.0.1) and flies a paper scenario through it
 twice: lockstep (the simulator waits for every command) and real time (50 Hz wall clock). The latency is
-taken in the simulator from putting the demand bundle to receiving its command (both clocks in the simulator's
-process). In the same run, the in-process wire link (codec + deadline monitor, no transport) gives the step time
-without Zenoh. Prints p50/p99/p99.9; ``--json`` writes ``{"lockstep": {"p50_ms", "p99_ms", "p999_ms", "steps",
-...}, "realtime": {..., "deadline_misses", "late"}, "inprocess_step": {...}}``.
+taken in the simulator from putting the demand bundle to receiving its decoded command (both clocks in the
+simulator's process). After each flight the allocator's ``mpca/<id>/timing`` query gives its side of the step
+(decode, allocate, encode, publish); the simulator's own stages are the demand's encoding and the wake-up of its
+loop after the command arrived.
+
+``--load K`` starts K CPU-burning processes of its own for the measurement (they stop by themselves after the
+bench's time, and the bench stops them by pid); ``--rt-priority N`` runs the allocator and this simulator under
+SCHED_FIFO N (``--cpu``, ``--lock-memory`` likewise). ``--matrix`` runs the three configurations of the README
+in turn (idle; 2 burners; 4 burners with priority 50). In the same process, the in-process wire link (codec +
+deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the step without Zenoh.
+
+Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"configurations": [{"load", "rt_priority", "lockstep": {...},
+"realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...}, "wire_overhead_p50_ms"}``.
 """
 from __future__ import annotations
 
@@ -19,14 +28,20 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
-from mpca.service.zenoh_session import open_session  # noqa: E402  (first: it sets BLAS to one thread before numpy)
+import mpca.schemas  # noqa: E402,F401  (first: one BLAS thread, before numpy loads)
 import numpy as np  # noqa: E402
+from mpca.schemas import keys  # noqa: E402
+from mpca.service import realtime  # noqa: E402
+from mpca.service.allocator import Allocator  # noqa: E402
+from mpca.service.zenoh_session import open_session  # noqa: E402
 from mpca.sim_client.loop import run, scenario_vehicle  # noqa: E402
 from mpca.sim_client.scenarios import get_scenario  # noqa: E402
 from mpca.sim_client.wire_link import WireLink  # noqa: E402
 from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
+
+MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the README's three configurations
+BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
 
 
 def free_port() -> int:
@@ -37,6 +52,8 @@ def free_port() -> int:
 
 def percentiles(seconds) -> dict:
     ms = np.asarray(seconds) * 1e3
+    if ms.size == 0:
+        return {"steps": 0}
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
             "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max()), "steps": int(ms.size)}
 
@@ -57,50 +74,114 @@ class TimedLink:
         self.inner.set_failure(failure)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default="T2-6", help="paper case (default: %(default)s)")
-    parser.add_argument("--lockstep-duration", type=float, default=50.0, help="s (default: %(default)s)")
-    parser.add_argument("--realtime-duration", type=float, default=50.0, help="s (default: %(default)s)")
-    parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
-    args = parser.parse_args(argv)
+def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[str]:
+    command = [sys.executable, "-m", "mpca.service.cli", "--listen", endpoint, "--id", "bench", "--actuators",
+               actuators, "--log-level", "WARNING"]
+    if rt_priority is not None:
+        command += ["--rt-priority", str(rt_priority)]
+    if args.cpu is not None:
+        command += ["--cpu", args.cpu]
+    return command + (["--lock-memory"] if args.lock_memory else [])
 
-    scenario = get_scenario(args.scenario)
-    vehicle = scenario_vehicle(scenario)
+
+def fly(session, scenario, vehicle, clock: str, duration_s: float) -> dict:
+    """One flight over Zenoh: the link's latency, its counts and the allocator's stage times."""
+    link = ZenohLink(session, vehicle, "bench", clock=clock)
+    try:
+        if not link.wait_for_allocator(15.0):
+            raise SystemExit("bench_loop: the allocator did not come up")
+        result = run(scenario, link, vehicle=vehicle, duration_s=duration_s)
+        s = link.stats
+        timing = next((json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.timing("bench"), timeout=5.0)
+                       if r.ok is not None), {})
+        return percentiles(s.latencies_s) | {
+            "late": s.late, "lost": s.lost, "deadline_misses": s.deadline_misses, "fallbacks": s.fallbacks,
+            "wall_s": result.wall_time_s, "allocator_stages_us": timing.get("stages", {}),
+            "simulator_stages_ms": {"encode": percentiles(s.encode_s), "wake": percentiles(s.wake_s)}}
+    finally:
+        link.close()
+
+
+def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
+    """Both flights with ``load`` burners and the allocator (and this process) at ``rt_priority``."""
     groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
     actuators = f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    daemon = subprocess.Popen([sys.executable, "-m", "mpca.service.cli", "--listen", endpoint, "--id", "bench",
-                               "--actuators", actuators, "--log-level", "WARNING"], cwd=ROOT)
-    report = {"scenario": args.scenario}
-    session = open_session("peer", connect=[endpoint])
+    bench_s = args.lockstep_duration + args.realtime_duration + 60.0
+    burners = [subprocess.Popen([sys.executable, "-c", BURN, str(bench_s)]) for _ in range(load)]
+    daemon = subprocess.Popen(allocator_command(endpoint, actuators, rt_priority, args), cwd=ROOT)
+    report = {"load": load, "rt_priority": rt_priority}
     try:
-        for clock, duration in (("lockstep", args.lockstep_duration), ("realtime", args.realtime_duration)):
-            link = ZenohLink(session, vehicle, "bench", clock=clock)
-            if not link.wait_for_allocator(15.0):
-                raise SystemExit("bench_loop: the allocator did not come up")
-            result = run(scenario, link, vehicle=vehicle, duration_s=duration)
-            report[clock] = percentiles(link.stats.latencies_s) | {
-                "late": link.stats.late, "lost": link.stats.lost, "deadline_misses": link.stats.deadline_misses,
-                "fallbacks": link.stats.fallbacks, "wall_s": result.wall_time_s}
-            link.close()
+        if rt_priority is not None:
+            report["warnings"] = realtime.apply(argparse.Namespace(rt_priority=rt_priority, cpu=args.cpu,
+                                                                   lock_memory=args.lock_memory))
+        session = open_session("peer", connect=[endpoint])
+        try:
+            for clock, duration in (("lockstep", args.lockstep_duration), ("realtime", args.realtime_duration)):
+                report[clock] = fly(session, scenario, vehicle, clock, duration)
+        finally:
+            session.close()
     finally:
-        session.close()
-        daemon.terminate()
-        daemon.wait(10)
-    timed = TimedLink(WireLink(vehicle))
-    run(scenario, timed, vehicle=vehicle, duration_s=args.lockstep_duration)
-    report["inprocess_step"] = percentiles(timed.times)
+        for process in (daemon, *burners):
+            process.terminate()
+        for process in (daemon, *burners):
+            process.wait(10)
+        if rt_priority is not None:   # back to normal for what follows in this process
+            realtime.normal_priority()
+    return report
 
-    print(f"scenario {args.scenario}; demand->command latency over Zenoh on loopback, in-process step beside it")
-    print(f"{'path':<16} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8} {'p99.9 ms':>9} {'max ms':>8}  notes")
-    for name in ("lockstep", "realtime", "inprocess_step"):
+
+def print_report(report: dict) -> None:
+    print(f"scenario {report['scenario']}; demand->command latency over Zenoh on loopback")
+    print(f"{'configuration':<22} {'path':<9} {'steps':>6} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}  notes")
+    for c in report["configurations"]:
+        name = f"load {c['load']}, " + ("no priority" if c["rt_priority"] is None else f"FIFO {c['rt_priority']}")
+        for clock in ("lockstep", "realtime"):
+            r = c[clock]
+            print(f"{name:<22} {clock:<9} {r['steps']:>6} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} "
+                  f"{r['p999_ms']:>7.3f} {r['max_ms']:>7.3f}  late {r['late']}, lost {r['lost']}, "
+                  f"deadline misses {r['deadline_misses']}, fallbacks {r['fallbacks']}")
+            stages = r["allocator_stages_us"]
+            if stages:
+                print(f"{'':<22} {'':<9} allocator p50/p99 us: " + ", ".join(
+                    f"{k} {v['p50_us']:.0f}/{v['p99_us']:.0f}" for k, v in stages.items())
+                      + f"; simulator encode {r['simulator_stages_ms']['encode']['p50_ms'] * 1e3:.0f} us, "
+                      f"wake {r['simulator_stages_ms']['wake']['p50_ms'] * 1e3:.0f} us")
+    for name in ("inprocess_wire_step", "allocator_step"):
         r = report[name]
-        notes = "" if name == "inprocess_step" else (f"late {r['late']}, lost {r['lost']}, deadline misses "
-                                                     f"{r['deadline_misses']}, fallbacks {r['fallbacks']}")
-        print(f"{name:<16} {r['steps']:>6} {r['p50_ms']:>8.3f} {r['p99_ms']:>8.3f} {r['p999_ms']:>9.3f} "
-              f"{r['max_ms']:>8.3f}  {notes}")
+        print(f"{name:<32} {r['steps']:>6} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['p999_ms']:>7.3f} "
+              f"{r['max_ms']:>7.3f}")
+    print(f"wire overhead (codec + monitor) at p50: {report['wire_overhead_p50_ms'] * 1e3:.0f} us")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    parser.add_argument("--scenario", default="T2-6", help="paper case (default: %(default)s)")
+    parser.add_argument("--lockstep-duration", type=float, default=50.0, help="s (default: %(default)s)")
+    parser.add_argument("--realtime-duration", type=float, default=50.0, help="s (default: %(default)s)")
+    parser.add_argument("--load", type=int, default=0, metavar="K", help="CPU-burning processes (default: 0)")
+    parser.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                        help="SCHED_FIFO priority of the allocator and the simulator (default: none)")
+    parser.add_argument("--cpu", default=None, metavar="LIST", help="CPU affinity of both (default: none)")
+    parser.add_argument("--lock-memory", action="store_true", help="mlockall in both")
+    parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
+    parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
+    args = parser.parse_args(argv)
+    if args.load < 0:
+        parser.error("--load must be >= 0")
+
+    scenario = get_scenario(args.scenario)
+    vehicle = scenario_vehicle(scenario)
+    report = {"scenario": args.scenario, "configurations": [
+        configuration(args, scenario, vehicle, load, priority)
+        for load, priority in (MATRIX if args.matrix else ((args.load, args.rt_priority),))]}
+    wire, alone = TimedLink(WireLink(vehicle)), TimedLink(Allocator(vehicle, "mpca"))
+    run(scenario, alone, vehicle=vehicle, duration_s=args.lockstep_duration)
+    run(scenario, wire, vehicle=vehicle, duration_s=args.lockstep_duration)
+    report["inprocess_wire_step"], report["allocator_step"] = percentiles(wire.times), percentiles(alone.times)
+    report["wire_overhead_p50_ms"] = report["inprocess_wire_step"]["p50_ms"] - report["allocator_step"]["p50_ms"]
+    print_report(report)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
     return 0
