@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+STARTUP_S = 60.0   # how long a daemon may take to serve: seconds on a busy 2-core machine, waited on, not slept
 
 
 def free_port() -> int:

@@ -13,7 +13,7 @@ from mpca.service.zenoh_session import open_session
 from mpca.sim_client.loop import run, scenario_vehicle
 from mpca.sim_client.scenarios import get_scenario
 from mpca.sim_client.zenoh_link import ZenohLink
-from tests.conftest import free_port
+from tests.conftest import STARTUP_S, free_port
 from tests.test_telemetry import read_recording
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -29,7 +29,7 @@ def test_daemon_logs_its_side_of_each_step(allocator_processes, tmp_path):
     session = open_session("peer", connect=[f"tcp/127.0.0.1:{port}"])
     try:
         link = ZenohLink(session, vehicle, "tele", clock="lockstep")
-        assert link.wait_for_allocator(15.0)
+        assert link.wait_for_allocator(STARTUP_S)
         result = run(scenario, link, vehicle=vehicle, duration_s=2.0)
         link.close()
     finally:

@@ -18,7 +18,7 @@ from mpca.sim_client.loop import run, scenario_vehicle
 from mpca.sim_client.scenarios import get_scenario
 from mpca.sim_client.wire_link import WireLink
 from mpca.sim_client.zenoh_link import ZenohLink
-from tests.conftest import free_port, wait_until
+from tests.conftest import STARTUP_S, free_port, wait_until
 from tests.test_wire import frame
 
 VEHICLE = load_vehicle()
@@ -81,7 +81,7 @@ def test_lockstep_over_zenoh_gives_the_in_process_numbers(allocator_processes, c
     session = open_session("peer", connect=[f"tcp/127.0.0.1:{port}"])
     try:
         link = ZenohLink(session, vehicle, "loop", clock="lockstep")
-        assert link.wait_for_allocator(15.0)
+        assert link.wait_for_allocator(STARTUP_S)
         assert link.model_mismatch() is None
         over_zenoh = run(scenario, link, vehicle=vehicle)
         in_process = run(scenario, WireLink(vehicle), vehicle=vehicle)
@@ -103,7 +103,7 @@ def test_slow_primary_falls_back_to_moic_within_the_budget(allocator_processes):
                         "--inject-delay-ms", "22")
     client = Client(f"tcp/127.0.0.1:{port}", "slow")
     try:
-        assert client.alive.wait(15.0)
+        assert client.alive.wait(STARTUP_S)
         replies = []
         for k in range(20):
             client.put(keys.demand("slow"), client.demand(k))
@@ -125,7 +125,7 @@ def test_no_demand_for_five_periods_holds_and_flags_stale(allocator_processes):
     allocator_processes("--listen", f"tcp/127.0.0.1:{port}", "--id", "stale")
     client = Client(f"tcp/127.0.0.1:{port}", "stale")
     try:
-        assert client.alive.wait(15.0)
+        assert client.alive.wait(STARTUP_S)
         for k in range(3):
             client.put(keys.demand("stale"), client.demand(k))
             last = client.next_command()
@@ -160,7 +160,7 @@ def test_malformed_and_hostile_frames_are_counted_and_never_stop_the_daemon(allo
     process = allocator_processes("--listen", f"tcp/127.0.0.1:{port}", "--id", "hostile")
     client = Client(f"tcp/127.0.0.1:{port}", "hostile")
     try:
-        assert client.alive.wait(15.0)
+        assert client.alive.wait(STARTUP_S)
         client.put(keys.demand("hostile"), client.demand(0))
         first = client.next_command()
         packets, expected = _hostile_packets(client)
@@ -202,7 +202,7 @@ def test_killed_allocator_is_seen_and_a_restarted_one_resumes(allocator_processe
     session = open_session("peer", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[endpoint])
     try:
         link = ZenohLink(session, vehicle, "phoenix", clock="realtime")
-        assert link.wait_for_allocator(15.0)
+        assert link.wait_for_allocator(STARTUP_S)
         events = {}
 
         def chaos():
@@ -243,7 +243,7 @@ def test_two_allocators_under_one_router_serve_two_simulators(allocator_processe
         session = open_session("client", connect=[router], retry_s=15.0)   # the router may still be starting
         try:
             link = ZenohLink(session, vehicle, vehicle_id, clock="lockstep")
-            assert link.wait_for_allocator(15.0)
+            assert link.wait_for_allocator(STARTUP_S)
             results[vehicle_id] = run(scenario, link, vehicle=vehicle, duration_s=6.0)
             link.close()
         except Exception as err:   # reported below: an assertion in a thread would be lost

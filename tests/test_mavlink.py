@@ -18,7 +18,7 @@ from mpca.sim_client.loop import run, scenario_vehicle
 from mpca.sim_client.mavlink_link import MavlinkLink
 from mpca.sim_client.scenarios import get_scenario
 from mpca.sim_client.wire_link import WireLink
-from tests.conftest import free_port, wait_until
+from tests.conftest import STARTUP_S, free_port, wait_until
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
@@ -51,7 +51,7 @@ class CommonClient:
     def send(self, data: bytes) -> None:
         self.sock.sendto(data, self.target)
 
-    def connect(self, timeout_s: float = 15.0):
+    def connect(self, timeout_s: float = STARTUP_S):
         """Say HEARTBEAT until the allocator's own comes back (it answers the peer it last heard)."""
         hello = self.writer.heartbeat_encode(common.MAV_TYPE_GCS, common.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
@@ -100,7 +100,7 @@ def test_lockstep_over_mavlink_gives_the_in_process_numbers(allocator_processes)
                  f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}")
     link = MavlinkLink(vehicle, f"udpout:127.0.0.1:{port}", clock="lockstep")
     try:
-        assert link.wait_for_allocator(15.0)
+        assert link.wait_for_allocator(STARTUP_S)
         over_mavlink = run(scenario, link, vehicle=vehicle)
         in_process = run(scenario, WireLink(vehicle), vehicle=vehicle)
         assert link.stats.lost == 0 and over_mavlink.metrics.steps == 2500

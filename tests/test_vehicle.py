@@ -1,4 +1,4 @@
-"""Vehicle files (service/vehicle.py): the default loads with the paper's numbers; every malformed file raises
+"""Vehicle files (schemas/vehicle.py): the default loads with the paper's numbers; every malformed file raises
 VehicleFileError whose message names the key (or section, or file) and the offending value."""
 import math
 import re
