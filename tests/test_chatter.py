@@ -1,12 +1,29 @@
-"""Command smoothness: the chatter measures (sim_client.chatter) on hand-made series."""
+"""Command smoothness: the chatter measures (sim_client.chatter) and MPCA's commands against them.
+
+The measures on hand-made series; then MPCA: the target QP inverts the actuator model, whose ZOH sampling zero
+near −1 makes any step in what the target must meet ring at 25 Hz. Before the G-drift correction the step came
+from each refresh of the QP matrices (service/allocation/target.py); these tests fly that mechanism open loop
+and the T1-2 case closed loop, with the correction and without it (the behaviour before).
+"""
 import math
 
 import numpy as np
 import pytest
 
+from service.allocation.mpca import MPCA
+from service.allocation.settings import MPCASettings
+from service.allocation.types import Demand
+from service.vehicle import load_vehicle
 from sim_client.chatter import REVERSAL_DEG, chatter_metrics, surface_chatter
+from sim_client.report import run_case
+from sim_client.scenarios import SCENARIOS
 
 DT = 0.02
+VEHICLE = load_vehicle().with_actuators(0.7, {"wing": 12.0, "tail": 8.0, "body": 5.0})  # T1-2's actuators
+G = VEHICLE.effectiveness()
+M = VEHICLE.m
+NAMES = [s.name for s in VEHICLE.surfaces]
+BEFORE = MPCASettings(effectiveness_drift_correction=False)
 
 
 # ---- the measures ---------------------------------------------------------------------------------------------------
@@ -52,3 +69,59 @@ def test_overall_pools_the_travels_and_takes_the_worst_surface():
     total_cmd = per["a"]["command_travel_deg"] + per["b"]["command_travel_deg"]
     assert out["overall"]["travel_ratio"] == pytest.approx(total_cmd / 6.0, rel=1e-6)
     assert out["overall"]["max_jump_deg"] == pytest.approx(per["b"]["max_jump_deg"])
+
+
+# ---- MPCA ---------------------------------------------------------------------------------------------------------
+def fly_drifting_effectiveness(settings: MPCASettings, steps: int = 300) -> dict:
+    """A constant reachable demand while G grows 2e-5 per step (as θ drifts in the closed loop), surfaces on
+    the allocator's own model: G crosses the 0.1 % refresh threshold every 50 steps."""
+    mpca = MPCA(VEHICLE, settings)
+    hold = VEHICLE.preferred_rad + np.radians([2.0, 2.0, 1.0, 1.0, 1.0, 0.0])
+    x = np.concatenate([hold, np.zeros(M)])
+    mpca.reset(x.copy())
+    y = G @ hold
+    commands, positions = [], []
+    for k in range(steps):
+        result = mpca.step(Demand(y_des=y, effectiveness=G * (1.0 + 2e-5 * k), actuator_state=x.copy()))
+        commands.append(result.command_rad)
+        positions.append(x[:M].copy())
+        x = mpca.model.predict(x, result.command_rad)
+    return chatter_metrics(np.array(commands), np.array(positions), NAMES)["overall"]
+
+
+def test_refreshing_the_matrices_does_not_ring_the_target():
+    before, after = fly_drifting_effectiveness(BEFORE), fly_drifting_effectiveness(MPCASettings())
+    assert before["travel_ratio"] > 5 and before["reversal_share"] > 0.1    # each refresh rings at 25 Hz
+    assert after["travel_ratio"] < 1.5 and after["reversal_share"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def t1_2_runs():
+    """T1-2 (ζ 0.7; ωn 12, 8, 5), 15 s: the refreshes at steps 250, 352, 471, 601 rang before."""
+    return {name: run_case(SCENARIOS["T1-2"], "mpca", 15.0, settings=settings)
+            for name, settings in (("before", BEFORE), ("after", MPCASettings()))}
+
+
+def _chatter(report):
+    return chatter_metrics(report.result.command, report.result.deflection, report.surface_names)
+
+
+def test_t1_2_commands_are_smooth(t1_2_runs):
+    after = _chatter(t1_2_runs["after"])
+    assert after["overall"]["travel_ratio"] <= 1.5
+    assert all(s["reversal_share"] < 0.01 for s in after["surfaces"].values())
+    assert after["overall"]["max_jump_deg"] < 1.2          # what the 60 deg/s rate limit allows in a step
+
+
+def test_t1_2_chattered_without_the_drift_correction(t1_2_runs):
+    """The same run with the correction off: the chatter the issue measured (travel several times the
+    surfaces', a period-two oscillation), so the test above can tell."""
+    before = _chatter(t1_2_runs["before"])
+    assert before["overall"]["travel_ratio"] > 3
+    assert before["overall"]["reversal_share"] > 0.02
+    assert before["overall"]["high_frequency_share"] > 0.9
+
+
+def test_smooth_commands_track_no_worse(t1_2_runs):
+    mse = {k: r.result.metrics.pitch_mse for k, r in t1_2_runs.items()}
+    assert mse["after"] < 1.5 * mse["before"]

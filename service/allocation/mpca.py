@@ -4,9 +4,12 @@ Each step runs a fixed pipeline:
 
 1. actuator state x_k: the measured one, else the model's prediction from the last command (eq. 7);
 2. failures applied to G and the limits (``effectiveness.py``);
-3. target calculation from the carried reference state x^r_0 and the preview (``target.py``, eq. 11-13);
+3. target calculation from the carried reference state x^r_0 and the preview (``target.py``, eq. 11-13), the
+   preview corrected for G's drift since the matrices were last rewritten
+   (``target.current_effectiveness_reference``);
 4. tracking MPC of that target from x_k (``tracking.py``, eq. 17-20); command u_k = ū_0 + u^r_0;
-5. carry x^r_1 as the next step's x^r_0 (eq. 10) and predict x_{k+1} for the next step's estimate.
+5. carry x^r_1 as the next step's x^r_0 (eq. 10), the target's positions as the next step's plan δ̂, and predict
+   x_{k+1} for the next step's estimate.
 
 Both QPs are built once and updated; each has its own back end (OSQP by default, or the cvxpy reference). The
 tracking QP may instead go to Lemke's method on its LCP form (paper §III.E, ``lcp.py``):
@@ -25,7 +28,7 @@ from .limits import saturation_flags
 from .lcp import LcpSolver
 from .qp import OsqpSolver
 from .settings import MPCASettings, TrackingSolver
-from .target import TargetProblem
+from .target import TargetProblem, current_effectiveness_reference
 from .tracking import TrackingProblem
 from .types import AllocationResult, Demand, Failure, FailureKind, SolveStatus
 
@@ -41,6 +44,7 @@ class MPCAState:
     state_estimate: np.ndarray          # the model's prediction of x_{k+1}, used when no measurement comes
     last_command: np.ndarray
     failures: FailureSet = FailureSet()
+    planned_positions: np.ndarray | None = None  # δ̂_{k+1..k+N} (N, m): the last target's positions, shifted
 
 
 class MPCA:
@@ -136,10 +140,14 @@ class MPCA:
         changed = self._configure(g_now, lower, upper)
         c = self._configured
         x_r0 = self._reference_start(x_k, c["x_lower"], c["x_upper"])
-        reference = preview_horizon(demand.y_des, demand.preview, N)
+        reference = target_reference = preview_horizon(demand.y_des, demand.preview, N)
+        if self.settings.effectiveness_drift_correction:   # meet it through G(θ_k), not the refreshed G_used
+            plan = self.state.planned_positions
+            plan = np.broadcast_to(x_r0[:v.m], (N, v.m)) if plan is None else plan
+            target_reference = current_effectiveness_reference(reference, plan, g_now, c["g"])
 
-        preferred = self.target.preferred_input(c["limits"], x_r0, reference, v.preferred_rad)
-        self.target.update(x_r0, reference, preferred)
+        preferred = self.target.preferred_input(c["limits"], x_r0, target_reference, v.preferred_rad)
+        self.target.update(x_r0, target_reference, preferred)
         target = self.target_solver.solve(self.target.qp, changed)
         if target.status == SolveStatus.FAILED:
             return self._hold(demand, g_now, lower, upper, target.status, target.iterations)
@@ -156,7 +164,8 @@ class MPCA:
 
         command = np.clip(self.tracking.first_input(tracking.z) + u_ref[0], lower, upper)
         x_next = model.predict(x_k, command)
-        self.state = replace(self.state, reference_state=x_ref[0], state_estimate=x_next, last_command=command)
+        self.state = replace(self.state, reference_state=x_ref[0], state_estimate=x_next, last_command=command,
+                             planned_positions=np.vstack([x_ref[1:, :v.m], x_ref[-1:, :v.m]]))
         return AllocationResult(
             command_rad=command, unallocated=reference[0] - g_now @ x_next[:v.m],
             saturation=saturation_flags(command, lower, upper, x_next[v.m:], -model.rate_max_rad_s,

@@ -87,6 +87,10 @@ class MPCASettings:
     effectiveness_refresh_change: float = 1e-3  # refresh the QP matrices when ‖G − G_used‖/‖G_used‖ exceeds this
     # (G moves ~1e-5 per step in the closed loop, measured: the matrices refresh every ~100 steps, and a
     # refactorisation is the largest single cost of a step. The unallocated acceleration uses the current G.)
+    effectiveness_drift_correction: bool = True  # between refreshes, the target's preview is corrected by
+    # (G − G_used)δ̂ (target.current_effectiveness_reference), so the target sees the present G as eq. 11 does.
+    # False: the QPs see G as of the last refresh, each refresh steps the target by up to the refresh change,
+    # and the exact inverse answers with 25 Hz chatter (7.8× the surface travel in T1-2; the behaviour before)
     target: TargetSettings = field(default_factory=TargetSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     osqp: OsqpSettings = field(default_factory=OsqpSettings)

@@ -30,6 +30,29 @@ Readings of the paper:
   x^r_i; the demand at k itself can no longer be met by this command.
 - Δ of eq. 13 is ``tightening_fraction`` times each limit's range, so a locked surface's ±0.05 deg band is
   tightened in proportion and never vanishes.
+- G between matrix refreshes (eq. 10-11 hold C_k = G(θ_k) C_act): K and H are rewritten only when G moves by
+  more than ``MPCASettings.effectiveness_refresh_change`` (0.1 %), so between refreshes they hold an older
+  G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
+  r_i − (G(θ_k) − G_used) δ̂_i, with δ̂ the last plan's positions, so the target meets the preview through
+  the present G to first order, as the paper's K_k does, and a refresh no longer steps the model.
+
+Why the commands chattered (measured on the closed loop before this reading): the target meets the preview
+exactly through the actuator model, i.e. it inverts the model over the horizon, and the ZOH discretisation of
+a second-order actuator has a sampling zero near −1 (−0.83 at ωn T_s = 0.4 to −0.97 at 0.1, ζ = 0.5-0.7),
+which the inverse turns into a pole: any step in what the target must meet rings at 25 Hz (the Nyquist
+frequency), decaying by about that zero per step, with amplitude ≈ step / C_act B (C_act B = 0.005-0.07).
+The step came from the refresh: G drifts about 1e-5 per step, so every ~100 steps the matrices jumped by
+0.1 % and the exact inverse answered with a burst (T1-2: all 11 bursts began at the 11 refresh steps;
+right flap 1.63, 0.83, 1.51, 0.96, … deg while the flap moved smoothly 1.13 → 1.30 deg). The tracking QP
+started each step on the target (x̄_0 < 5e-15) and returned ū = 0, which is why its weights did not reach
+it. With the correction, command travel is 1.00-1.02× surface travel in all 14 cases (7.8× in T1-2 before)
+and no step reverses a command by more than 0.1 deg (8-20 % of steps on the worst surface before), with no
+new weight: the paper's cost and constraints are unchanged.
+
+Measured and not chosen (T1-2, T1-6, T2-4, T2-6, 25 s): a penalty r_Δ‖u^r_i − u^r_{i−1}‖² in this QP
+smooths only by giving up tracking (r_Δ = 1: pitch-rate MSE 2×, travel still 1.4-4.8×; r_Δ = 10: clean, MSE
+7×), a second difference likewise, u^p = each step's static inverse 4-10× the MSE; refreshing the matrices
+every step would remove the steps too, at a refactorisation per step.
 
 The condensed form is used (rather than states as variables) because it has no equality rows: ADMM then
 needs about half the iterations on this problem (measured), and G enters only the dense Hessian block
@@ -45,6 +68,17 @@ from .actuator import ActuatorModel, prediction_matrices
 from .horizon import per_step
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import PreferredInput, TargetSettings
+
+
+def current_effectiveness_reference(reference: np.ndarray, planned_positions: np.ndarray, g_now: np.ndarray,
+                                    g_used: np.ndarray) -> np.ndarray:
+    """The preview the target must meet through the G_used in its matrices so that the present G(θ_k) meets
+    ``reference`` (eq. 10-11 with C_k = G(θ_k) C_act): r_i − (G(θ_k) − G_used) δ̂_i, i = 1..N (N, 3).
+
+    Exact to first order in the drift: G(θ_k)δ_i = G_used δ_i + (G(θ_k) − G_used)(δ̂_i + (δ_i − δ̂_i)), and the
+    term left out is (≤ 0.1 %) × (how far the new plan moves from the last). ``planned_positions`` δ̂ (N, m):
+    the last target's positions shifted one step (its last held), or x^r_0's where there is no plan yet."""
+    return reference - planned_positions @ (g_now - g_used).T
 
 
 class TargetProblem:
