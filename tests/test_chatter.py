@@ -12,7 +12,7 @@ import pytest
 
 from service.allocation.mpca import MPCA
 from service.allocation.settings import MPCASettings
-from service.allocation.types import Demand
+from service.allocation.types import Demand, Failure, FailureKind
 from service.vehicle import load_vehicle
 from sim_client.chatter import REVERSAL_DEG, chatter_metrics, surface_chatter
 from sim_client.report import run_case
@@ -125,3 +125,29 @@ def test_t1_2_chattered_without_the_drift_correction(t1_2_runs):
 def test_smooth_commands_track_no_worse(t1_2_runs):
     mse = {k: r.result.metrics.pitch_mse for k, r in t1_2_runs.items()}
     assert mse["after"] < 1.5 * mse["before"]
+
+
+def test_locked_surface_leaves_no_ridge_residual_in_the_target():
+    """Right flap locked at 0, a reachable pitch demand: the weighted minimum-energy u^p leaves the flap at its
+    lock and the others meet the demand exactly (with W = I they missed it by 0.01 rad/s², the ridge compromise
+    of R_r against a u^p the box refused)."""
+    mpca = MPCA(VEHICLE)
+    mpca.set_failure(Failure(surface=0, kind=FailureKind.LOCKED, position_rad=0.0))
+    x = np.concatenate([VEHICLE.preferred_rad, np.zeros(M)])
+    y = G @ VEHICLE.preferred_rad + np.array([0.0, -0.3, 0.0])
+    for _ in range(150):
+        x[0] = x[M] = 0.0                                   # the flap does not move, whatever it is told
+        result = mpca.step(Demand(y_des=y, effectiveness=G, actuator_state=x.copy()))
+        x = mpca.model.predict(x, result.command_rad)
+    x[0] = x[M] = 0.0
+    assert np.max(np.abs(G @ x[:M] - y)) < 1e-6
+    assert abs(math.degrees(result.command_rad[0])) < 1e-3   # commanded where it is stuck
+
+
+def test_locked_flap_costs_no_more_than_nominal(t1_2_runs):
+    """T2-2 is T1-2 with the right flap locked at 0: it cost 3.4× the nominal pitch-rate MSE before."""
+    locked = run_case(SCENARIOS["T2-2"], "mpca", 15.0)
+    assert locked.result.metrics.pitch_mse < 1.3 * t1_2_runs["after"].result.metrics.pitch_mse
+    flap = _chatter(locked)
+    assert flap["overall"]["travel_ratio"] <= 1.5
+    assert all(s["reversal_share"] < 0.01 for s in flap["surfaces"].values())

@@ -114,7 +114,10 @@ class MPCA:
         c = {"g": g, "lower": lower, "upper": upper, "failures": self.state.failures, "scale": axis_scale(g),
              "x_lower": np.concatenate([lower, -rate]), "x_upper": np.concatenate([upper, rate])}
         c["limits"] = self.target.tightened_limits(lower, upper)
-        self.target.configure(g, c["scale"], c["limits"])
+        fixed = np.zeros(self.vehicle.m, dtype=bool)   # surfaces that no longer follow commands
+        for f in self.state.failures.failures:
+            fixed[f.surface] = f.kind in (FailureKind.LOCKED, FailureKind.FLOATING)
+        self.target.configure(g, c["scale"], c["limits"], fixed)
         refresh = self._configured is None or self._configured["failures"] != c["failures"]
         self.tracking.configure(g, c["scale"], lower, upper, c["x_lower"], c["x_upper"], refresh)
         self._configured = c

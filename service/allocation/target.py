@@ -30,6 +30,13 @@ Readings of the paper:
   x^r_i; the demand at k itself can no longer be met by this command.
 - Δ of eq. 13 is ``tightening_fraction`` times each limit's range, so a locked surface's ±0.05 deg band is
   tightened in proportion and never vanishes.
+- u^p of eq. 12 (``preferred_input``, default ``MIN_ENERGY``) is the paper's *weighted* minimum-energy input
+  W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹r with W⁻¹ = diag(1 on a healthy surface, 0 on a locked or floating one): a surface that no
+  longer follows commands is left at its lock (the band's centre). With W = I it asked the locked surface
+  for its share, the box refused it, and R_r then pulled the others toward a u^p that misses the preview:
+  a ridge compromise (target output residual p50 2.9e-3 rad of coordinated deflection in T2-1, 7e-8 nominal)
+  that cost 3.7× the nominal pitch-rate MSE with the right flap locked (8.1e-8 against 2.1e-8; the right
+  tail, a yaw surface, left its residual mostly in yaw).
 - G between matrix refreshes (eq. 10-11 hold C_k = G(θ_k) C_act): K and H are rewritten only when G moves by
   more than ``MPCASettings.effectiveness_refresh_change`` (0.1 %), so between refreshes they hold an older
   G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
@@ -120,13 +127,17 @@ class TargetProblem:
         x_hi = np.concatenate([u_upper - du, rate * (1 - 2 * f)])
         return u_lower + du, u_upper - du, x_lo, x_hi
 
-    def configure(self, g: np.ndarray, scale: np.ndarray, limits: tuple) -> None:
+    def configure(self, g: np.ndarray, scale: np.ndarray, limits: tuple, fixed: np.ndarray | None = None) -> None:
         """Write what changes only with G (refreshed) or the limits (failures): the Hessian block
-        2(P_r KᵀK + R_r I) with K = S_y C̄ Gamma, and the tightened ``limits`` from :meth:`tightened_limits`."""
+        2(P_r KᵀK + R_r I) with K = S_y C̄ Gamma, and the tightened ``limits`` from :meth:`tightened_limits`.
+        ``fixed`` (m,) marks the surfaces that no longer follow commands (locked, floating): the minimum-energy
+        u^p leaves them at their lock (W⁻¹ = 0 on them)."""
         qp, N, m, s = self.qp, self.horizon, self.model.m, self.settings
+        self._fixed = np.zeros(m, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
-        self._k_pinv = np.linalg.pinv(self._k)   # Kᵀ(KKᵀ)⁻¹ for the minimum-energy u^p
+        w_inv = np.tile(~self._fixed, N)           # diag(W⁻¹) of the weighted minimum-energy u^p
+        self._k_pinv = w_inv[:, None] * np.linalg.pinv(self._k * w_inv)   # W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹, cached with K
         self._hessian.write(qp.P, 2 * (s.output_slack_weight * self._k.T @ self._k + s.input_weight * np.eye(m * N)))
         self._scale = scale
         u_lo, u_hi, x_lo, x_hi = limits
@@ -149,12 +160,15 @@ class TargetProblem:
                         preferred_rad: np.ndarray) -> np.ndarray:
         """u^p (N, m) of eq. 12, after :meth:`configure`.
 
-        ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input (W = I) taken about the preferred
-        deflections u_0 = δ_p, u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r_k − K u_0): it meets the preview exactly, so R_r only
-        resolves the redundancy and a reachable demand is met with no output error (with u^p = δ_p the
-        quadratic output penalty is a ridge regression against R_r and leaves a steady error). K⁺ is cached
-        with K. ``PREFERRED``: u^p = δ_p (the paper's "u^p = 0")."""
-        base = np.broadcast_to(np.clip(preferred_rad, limits[0], limits[1]), (self.horizon, preferred_rad.size))
+        ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input taken about the preferred
+        deflections u_0, u^p = u_0 + W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹(r_k − K u_0), W⁻¹ = diag(1 healthy, 0 locked or floating):
+        it meets the preview exactly with the surfaces that can move, so R_r only resolves the redundancy and a
+        reachable demand is met with no output error (with u^p = δ_p the quadratic output penalty is a ridge
+        regression against R_r and leaves a steady error). ``PREFERRED``: u^p = u_0 (the paper's "u^p = 0").
+        u_0 = δ_p clipped into the tightened box; on a fixed surface the centre of its band (where it is)."""
+        centre = 0.5 * (limits[0] + limits[1])
+        u_0 = np.where(self._fixed, centre, np.clip(preferred_rad, limits[0], limits[1]))
+        base = np.broadcast_to(u_0, (self.horizon, preferred_rad.size))
         if self.settings.preferred_input == PreferredInput.PREFERRED:
             return base
         residual = (reference * self._scale).ravel() - self._h @ x_start - self._k @ base.ravel()
