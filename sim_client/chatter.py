@@ -85,20 +85,20 @@ def chatter_metrics(command: np.ndarray, deflection: np.ndarray, surface_names: 
     """JSON-ready measures of a run: ``{"overall": {...}, "surfaces": {name: {...}}}`` from (n, m) arrays in rad.
 
     ``overall``: ``travel_ratio`` (all command travel / all deflection travel), ``max_jump_deg`` (largest on any
-    surface), ``reversal_share`` (worst surface) and its ``reversal_worst_surface``, ``high_frequency_share``
-    (pooled energy of Δc above 5 Hz). Shares are fractions, not per cent."""
+    surface), ``reversal_share`` (worst surface) and its ``reversal_worst_surface`` (None when no step
+    reverses), ``high_frequency_share`` (pooled energy of Δc above 5 Hz). Shares are fractions, not per cent."""
     c, d = np.asarray(command, dtype=float), np.asarray(deflection, dtype=float)
     per = {name: surface_chatter(c[:, j], d[:, j], dt_s) for j, name in enumerate(surface_names)}
     c_travel = sum(s.command_travel_deg for s in per.values())
     d_travel = sum(s.deflection_travel_deg for s in per.values())
     worst = max(per, key=lambda n: per[n].reversal_share) if per else None
+    share = per[worst].reversal_share if worst is not None else 0.0
     energies = [_hf_energy(np.diff(c[:, j]), dt_s, HIGH_FREQUENCY_HZ) for j in range(len(surface_names))]
     hf, total = sum(e[0] for e in energies), sum(e[1] for e in energies)
     overall = {"travel_ratio": c_travel / d_travel if d_travel >= math.degrees(MIN_TRAVEL_RAD) else None,
                "command_travel_deg": c_travel, "deflection_travel_deg": d_travel,
                "max_jump_deg": max((s.max_jump_deg for s in per.values()), default=0.0),
-               "reversal_share": per[worst].reversal_share if worst is not None else 0.0,
-               "reversal_worst_surface": worst,
+               "reversal_share": share, "reversal_worst_surface": worst if share > 0 else None,
                "high_frequency_share": hf / total if total > 0 else None}
     return {"overall": overall, "surfaces": {n: asdict(s) for n, s in per.items()}}
 
@@ -108,5 +108,6 @@ def chatter_line(overall: dict) -> str:
     ratio, hf = overall["travel_ratio"], overall["high_frequency_share"]
     return (f"command travel {'n/a' if ratio is None else f'{ratio:.2f}'}x surface travel, "
             f"max jump {overall['max_jump_deg']:.3g} deg/step, reversals > {REVERSAL_DEG:g} deg "
-            f"{100 * overall['reversal_share']:.1f}% of steps (worst: {overall['reversal_worst_surface']}), "
+            f"{100 * overall['reversal_share']:.1f}% of steps"
+            + (f" ({overall['reversal_worst_surface']})" if overall["reversal_worst_surface"] else "") + ", "
             f"{'n/a' if hf is None else f'{100 * hf:.0f}%'} of the variation above {HIGH_FREQUENCY_HZ:g} Hz")

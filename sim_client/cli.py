@@ -9,7 +9,8 @@
 The run is in-process: the allocator is ``Allocator(scenario_vehicle(scenario, base_vehicle), method)``, driven by
 ``sim_client.loop.run``. The summary gives the pitch-rate MSE and max error, the roll and yaw max errors (rad/s,
 deg/s in brackets), whether the run went unstable (a body rate beyond ±3 rad/s), the allocator's compute time per
-step (p50/p99, ms), the solver statuses, surface saturation, the wall time and the number of steps. ``--json``
+step (p50/p99, ms), the solver statuses, surface saturation, how smooth the commands are (``sim_client.chatter``),
+the wall time and the number of steps. ``--json``
 writes the metrics object described in ``sim_client.report``. ``--rerun MODE`` sends live telemetry to the Rerun
 viewer (``off``, ``save=FILE``, ``connect[=URL]``, ``serve[=PORT]``, ``spawn[=PORT]``; see ``sim_client.telemetry``);
 the summary then says where it went and what logging cost per step.
@@ -32,6 +33,7 @@ from pathlib import Path
 
 from service.vehicle import DEFAULT_VEHICLE, VehicleFileError
 from service.zenoh_session import DEFAULT_ENDPOINT
+from sim_client.chatter import chatter_line
 from sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
 from service.allocation.settings import MPCASettings, TrackingSolver
@@ -183,6 +185,7 @@ def format_summary(rep: CaseReport) -> str:
         if p_ or r_:
             sat.append(f"{name} {100 * p_ / max(1, m.steps):.0f}% pos/{100 * r_ / max(1, m.steps):.0f}% rate")
     lines.append("saturation  " + ("; ".join(sat) + " of steps" if sat else "none"))
+    lines.append("commands    " + chatter_line(rep.chatter()["overall"]))
     speed = (m.steps * 0.02) / rep.wall_s if rep.wall_s > 0 else math.inf
     lines.append(f"wall        {rep.wall_s:.2f} s for {m.steps} steps ({speed:.1f}x real time)")
     return "\n".join(lines)

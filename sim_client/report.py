@@ -14,12 +14,19 @@ JSON layout of a run (:meth:`CaseReport.to_json`), rates in rad/s, MSE in (rad/s
      "compute_p50_ms": ..., "compute_p99_ms": ..., "call_p50_ms": ..., "call_p99_ms": ...,
      "wall_s": ..., "steps": 2500,
      "solver": {"status_counts": {"SOLVED": 2500}, "held_steps": 0, "iterations_p50": ..., "iterations_max": ...},
-     "saturation": {"position_steps": {"right_flap": 0, ...}, "rate_steps": {...}}}
+     "saturation": {"position_steps": {"right_flap": 0, ...}, "rate_steps": {...}},
+     "chatter": {"overall": {"travel_ratio": ..., "command_travel_deg": ..., "deflection_travel_deg": ...,
+                             "max_jump_deg": ..., "reversal_share": ..., "reversal_worst_surface": ...,
+                             "high_frequency_share": ...},
+                 "surfaces": {"right_flap": {the same but the worst surface}, ...}}}
 
 ``mse``/``max_err`` are the pitch-rate MSE and max error of ω_m − ω; ``roll_max``/``yaw_max`` the roll and yaw
 rate max errors; "unstable" means a body rate left ±3 rad/s (the run stops there and the metrics cover the steps
 before). ``held_steps`` counts steps where the solver gave no usable answer and the allocator held its last
-command (status FAILED). Non-finite numbers are written as null, so the file is strict JSON.
+command (status FAILED). ``chatter`` measures how smooth the commands are against the surfaces' motion
+(:mod:`sim_client.chatter`: command/deflection travel, largest step-to-step jump in deg, share of steps that reverse
+the command by > 0.1 deg, share of the command's variation above 5 Hz; null where undefined, e.g. the travel ratio of
+a surface that does not move). Non-finite numbers are written as null, so the file is strict JSON.
 """
 from __future__ import annotations
 
@@ -38,6 +45,7 @@ import numpy as np
 from service.allocation.types import AllocationResult, Demand, Failure, Saturation, SolveStatus
 from service.allocator import Allocator
 from service.vehicle import Vehicle, load_vehicle
+from sim_client.chatter import chatter_metrics
 from sim_client.loop import RunResult, run
 from sim_client.scenarios import Scenario, scenario_vehicle
 
@@ -171,8 +179,16 @@ class CaseReport:
                "compute_p50_ms": m.compute_p50_ms, "compute_p99_ms": m.compute_p99_ms,
                "call_p50_ms": m.call_p50_ms, "call_p99_ms": m.call_p99_ms,
                "wall_s": self.wall_s, "steps": self.steps,
-               "solver": self.solver, "saturation": self.saturation}
+               "solver": self.solver, "saturation": self.saturation, "chatter": self.chatter()}
         return {k: (finite_or_none(v) if isinstance(v, float) else v) for k, v in out.items()}
+
+    def chatter(self) -> dict:
+        """The run's command smoothness (``sim_client.chatter.chatter_metrics``), floats finite or None."""
+        out = chatter_metrics(self.result.command, self.result.deflection, self.surface_names)
+
+        def clean(d: dict) -> dict:
+            return {k: finite_or_none(v) if isinstance(v, float) else v for k, v in d.items()}
+        return {"overall": clean(out["overall"]), "surfaces": {n: clean(d) for n, d in out["surfaces"].items()}}
 
     def series(self) -> dict:
         """The arrays the plots need (picklable): t, rate error ω_m − ω, deflection, command (rad, rad/s)."""

@@ -47,6 +47,7 @@ import numpy as np
 
 from service.allocation.effectiveness import FailureSet, apply_failures
 from service.allocation.types import AllocationResult, Failure, FailureKind, SolveStatus
+from sim_client.chatter import chatter_line, chatter_metrics
 from sim_client.controller import TS
 from sim_client.telemetry_scene import (AXES, FAILED_RGB, HEALTHY_RGB, blueprint, log_static, per_step_paths,
                                         surface_mounts)
@@ -483,9 +484,14 @@ class Telemetry:
         if m.unstable:
             b.events.append((k, t, "ERROR", f"t = {m.unstable_time_s:.2f} s: UNSTABLE: a body rate left ±3 rad/s; "
                                             f"the run stops after {m.steps} steps"))
+        smooth = ""
+        if m.steps:   # how smooth the commands were (sim_client.chatter)
+            overall = chatter_metrics(result.command, result.deflection, list(self.names), self.ts)["overall"]
+            smooth = "; commands: " + chatter_line(overall)
         b.events.append((k, t, "INFO", f"end after {m.steps} steps: pitch-rate MSE {m.pitch_mse:.3e} (rad/s)², "
                                        f"max error {m.pitch_max_error * _DEG:.3g} deg/s; roll max "
-                                       f"{m.roll_max_error * _DEG:.3g}, yaw max {m.yaw_max_error * _DEG:.3g} deg/s"))
+                                       f"{m.roll_max_error * _DEG:.3g}, yaw max {m.yaw_max_error * _DEG:.3g} deg/s"
+                                       + smooth))
 
     def summary(self) -> str:
         """One line for the CLI: where the data went and what logging cost per step."""

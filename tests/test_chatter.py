@@ -5,6 +5,7 @@ near −1 makes any step in what the target must meet ring at 25 Hz. Before the 
 from each refresh of the QP matrices (service/allocation/target.py); these tests fly that mechanism open loop
 and the T1-2 case closed loop, with the correction and without it (the behaviour before).
 """
+import json
 import math
 
 import numpy as np
@@ -151,3 +152,23 @@ def test_locked_flap_costs_no_more_than_nominal(t1_2_runs):
     flap = _chatter(locked)
     assert flap["overall"]["travel_ratio"] <= 1.5
     assert all(s["reversal_share"] < 0.01 for s in flap["surfaces"].values())
+
+
+# ---- in every run's metrics ---------------------------------------------------------------------------------------
+def test_cli_summary_json_and_rerun_end_event_carry_the_measures(tmp_path, capsys):
+    from sim_client.cli import main
+
+    from .test_telemetry import flat, read_recording
+    out_json, rrd = tmp_path / "run.json", tmp_path / "run.rrd"
+    assert main(["--scenario", "T2-6", "--allocator", "moic", "--duration", "2", "--json", str(out_json),
+                 "--rerun", f"save={rrd}"]) == 0
+    summary = capsys.readouterr().out
+    doc = json.loads(out_json.read_text())
+    overall, surfaces = doc["chatter"]["overall"], doc["chatter"]["surfaces"]
+    assert set(surfaces) == set(NAMES)
+    assert surfaces["right_tail"]["travel_ratio"] is None          # locked at -1.5 deg: it does not move
+    assert 0.5 < overall["travel_ratio"] < 1.5 and overall["reversal_share"] == 0.0   # MOIC follows its box
+    line = [t for t in summary.splitlines() if t.startswith("commands")]
+    assert len(line) == 1 and f"{overall['travel_ratio']:.2f}x surface travel" in line[0]
+    end = flat(read_recording(rrd)["events"]["TextLog:text"])[-1]
+    assert end.startswith("end after 100 steps") and line[0].split(maxsplit=1)[1] in end
