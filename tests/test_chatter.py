@@ -172,3 +172,35 @@ def test_cli_summary_json_and_rerun_end_event_carry_the_measures(tmp_path, capsy
     assert len(line) == 1 and f"{overall['travel_ratio']:.2f}x surface travel" in line[0]
     end = flat(read_recording(rrd)["events"]["TextLog:text"])[-1]
     assert end.startswith("end after 100 steps") and line[0].split(maxsplit=1)[1] in end
+
+
+# ---- in the tables --------------------------------------------------------------------------------------------------
+def _tables_module():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parent.parent / "tools" / "reproduce_tables.py"
+    spec = importlib.util.spec_from_file_location("reproduce_tables", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _metrics(mse: float, travel: float, reversal_shares: dict) -> dict:
+    surfaces = {n: {"reversal_share": s} for n, s in reversal_shares.items()}
+    return {"mse": mse, "max_err": 1e-3, "unstable": False, "unstable_time_s": None,
+            "chatter": {"overall": {"travel_ratio": travel}, "surfaces": surfaces}}
+
+
+def test_tables_judge_smoothness_on_every_surface_and_the_spread_of_mpca():
+    rt = _tables_module()
+    moic = _metrics(1e-6, 1.0, {"a": 0.0, "b": 0.0})
+    smooth, zigzag = _metrics(2e-8, 1.02, {"a": 0.0, "b": 0.009}), _metrics(3e-8, 1.2, {"a": 0.0, "b": 0.011})
+    assert rt.judge(smooth, moic, tail=False)["mpca_smooth"] is True
+    assert rt.judge(zigzag, moic, tail=False)["mpca_smooth"] is False           # one surface over 1 %
+    assert rt.judge(_metrics(2e-8, 1.6, {"a": 0.0}), moic, tail=False)["mpca_smooth"] is False
+    rows = [{"id": cid, "mpca": met, "targets": {}} for cid, met in
+            (("T1-1", smooth), ("T1-2", _metrics(3.9e-8, 1.0, {})), ("T1-3", _metrics(4.1e-8, 1.0, {})))]
+    spread = rt.mse_spread(rows)
+    assert spread["best"] == "T1-1" and spread["worst"] == "T1-3" and spread["holds"] is False
+    assert spread["ratio"] == pytest.approx(4.1 / 2.0)
+    assert rt.mse_spread(rows[:2])["holds"] is True

@@ -90,7 +90,7 @@ def test_reproduce_tables_writes_json_markdown_and_plots(tmp_path):
         for method in ("moic", "mpca"):
             assert METRIC_KEYS | {"wall_s", "steps"} <= set(case[method])
             assert case[method]["steps"] == 50
-        assert set(case["targets"]) == {"mse_lower", "max_err_lower", "mpca_bounded", "tail_ratio"}
+        assert set(case["targets"]) == {"mse_lower", "max_err_lower", "mpca_bounded", "tail_ratio", "mpca_smooth"}
         assert case["paper"]["mpca_mse"] > 0
     assert data["cases"][1]["tail_failure"] and not data["cases"][0]["tail_failure"]
     assert {"mpca_below_moic_and_bounded", "tail_moic_10x_or_unstable"} <= set(data["targets"])
