@@ -53,13 +53,16 @@ The step came from the refresh: G drifts about 1e-5 per step, so every ~100 step
 right flap 1.63, 0.83, 1.51, 0.96, … deg while the flap moved smoothly 1.13 → 1.30 deg). The tracking QP
 started each step on the target (x̄_0 < 5e-15) and returned ū = 0, which is why its weights did not reach
 it. With the correction, command travel is 1.00-1.02× surface travel in all 14 cases (7.8× in T1-2 before)
-and no step reverses a command by more than 0.1 deg (8-20 % of steps on the worst surface before), with no
+and under 0.1 % of steps reverse a command by more than 0.1 deg (5-20 % on the worst surface before), with no
 new weight: the paper's cost and constraints are unchanged.
 
-Measured and not chosen (T1-2, T1-6, T2-4, T2-6, 25 s): a penalty r_Δ‖u^r_i − u^r_{i−1}‖² in this QP
-smooths only by giving up tracking (r_Δ = 1: pitch-rate MSE 2×, travel still 1.4-4.8×; r_Δ = 10: clean, MSE
-7×), a second difference likewise, u^p = each step's static inverse 4-10× the MSE; refreshing the matrices
-every step would remove the steps too, at a refactorisation per step.
+Measured and not chosen (T1-2, T1-6, T2-4, T2-6, 25 s, without the correction): a penalty
+r_Δ‖u^r_i − u^r_{i−1}‖² in this QP smooths only by giving up tracking (r_Δ = 1: pitch-rate MSE 2×, travel
+still 1.4-4.8×; r_Δ = 10: clean, MSE 7×), a second difference likewise, u^p = each step's static inverse 4-10×
+the MSE; refreshing the matrices every step would remove the steps too, at a refactorisation per step. What
+the correction leaves: a step in the demand itself (or a failure mid-flight) still rings the exact inverse
+(a 0.1 rad/s² pitch step: −25, +29, −19, … deg commands, decaying by ~12 % a step); r_Δ would tame it only at a
+tracking cost (r_Δ = 0.1 with the correction: +14 % pitch MSE, the step still 87× the surface travel).
 
 The condensed form is used (rather than states as variables) because it has no equality rows: ADMM then
 needs about half the iterations on this problem (measured), and G enters only the dense Hessian block
