@@ -15,7 +15,8 @@ class PreferredInput(str, Enum):
     """u^p of eq. 12."""
 
     PREFERRED = "preferred"    # the vehicle's preferred deflections δ_p (zero for flaps and tails): the paper's "0"
-    MIN_ENERGY = "min_energy"  # u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r − K u_0) about u_0 = δ_p: the paper's minimum-energy choice
+    MIN_ENERGY = "min_energy"  # u^p = u_0 + W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹(r − K u_0) about u_0 = δ_p: the paper's weighted minimum-
+    # energy choice, W⁻¹ = 1 on healthy surfaces and 0 on locked or floating ones (left at their lock)
 
 
 @dataclass(frozen=True)
