@@ -35,8 +35,7 @@ Readings of the paper:
   longer follows commands is left at its lock (the band's centre). With W = I it asked the locked surface
   for its share, the box refused it, and R_r then pulled the others toward a u^p that misses the preview:
   a ridge compromise (target output residual p50 2.9e-3 rad of coordinated deflection in T2-1, 7e-8 nominal)
-  that cost 3.7× the nominal pitch-rate MSE with the right flap locked (8.1e-8 against 2.1e-8; the right
-  tail, a yaw surface, left its residual mostly in yaw).
+  that cost 3.7× the nominal pitch-rate MSE with the right flap locked (8.1e-8 against 2.1e-8).
 - G between matrix refreshes (eq. 10-11 hold C_k = G(θ_k) C_act): K and H are rewritten only when G moves by
   more than ``MPCASettings.effectiveness_refresh_change`` (0.1 %), so between refreshes they hold an older
   G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
@@ -58,7 +57,7 @@ new weight: the paper's cost and constraints are unchanged.
 
 Measured and not chosen (T1-2, T1-6, T2-4, T2-6, 25 s, without the correction): a penalty
 r_Δ‖u^r_i − u^r_{i−1}‖² in this QP smooths only by giving up tracking (r_Δ = 1: pitch-rate MSE 2×, travel
-still 1.4-4.8×; r_Δ = 10: clean, MSE 7×), a second difference likewise, u^p = each step's static inverse 4-10×
+still 1.4-4.8×; r_Δ = 10: clean, MSE 7×), a second difference likewise, u^p = each step's static inverse 6-11×
 the MSE; refreshing the matrices every step would remove the steps too, at a refactorisation per step. What
 the correction leaves: a step in the demand itself (or a failure mid-flight) still rings the exact inverse
 (a 0.1 rad/s² pitch step: −25, +29, −19, … deg commands, decaying by ~12 % a step); r_Δ would tame it only at a
@@ -119,6 +118,7 @@ class TargetProblem:
         self.qp = QuadraticProgram(P=p_matrix, q=np.zeros(n), A=matrix, lb=np.full(rows, -INFINITY),
                                    ub=np.full(rows, INFINITY))
         self._k = self._h = None     # K = S_y C̄ Gamma, H = S_y C̄ Phi for the G in use
+        self._fixed = np.zeros(m, dtype=bool)   # surfaces that no longer follow commands (configure)
         self._x_start = np.zeros(nx)
 
     def tightened_limits(self, u_lower: np.ndarray, u_upper: np.ndarray):
