@@ -9,7 +9,8 @@
 The run is in-process: the allocator is ``Allocator(scenario_vehicle(scenario, base_vehicle), method)``, driven by
 ``mpca.sim_client.loop.run``. The summary gives the pitch-rate MSE and max error, the roll and yaw max errors (rad/s,
 deg/s in brackets), whether the run went unstable (a body rate beyond ±3 rad/s), the allocator's compute time per
-step (p50/p99, ms), the solver statuses, surface saturation, the wall time and the number of steps. ``--json``
+step (p50/p99, ms), the solver statuses, surface saturation, how smooth the commands are (``mpca.sim_client.chatter``),
+the wall time and the number of steps. ``--json``
 writes the metrics object described in ``mpca.sim_client.report``. ``--rerun MODE`` sends live telemetry to the Rerun
 viewer (``off``, ``save=FILE``, ``connect[=URL]``, ``serve[=PORT]``, ``spawn[=PORT]``; see ``mpca.sim_client.telemetry``);
 the summary then says where it went and what logging cost per step.
@@ -36,6 +37,7 @@ from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError
 from mpca.service import realtime
 from mpca.service.allocation.settings import MPCASettings, TrackingSolver
 from mpca.service.zenoh_session import DEFAULT_ENDPOINT
+from mpca.sim_client.chatter import chatter_line
 from mpca.sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from mpca.sim_client.rerun_sink import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
 from mpca.sim_client.transport_link import link_counts
@@ -188,6 +190,7 @@ def format_summary(rep: CaseReport) -> str:
         if p_ or r_:
             sat.append(f"{name} {100 * p_ / max(1, m.steps):.0f}% pos/{100 * r_ / max(1, m.steps):.0f}% rate")
     lines.append("saturation  " + ("; ".join(sat) + " of steps" if sat else "none"))
+    lines.append("commands    " + chatter_line(rep.chatter()["overall"]))
     speed = (m.steps * SAMPLE_PERIOD_S) / rep.wall_s if rep.wall_s > 0 else math.inf
     lines.append(f"wall        {rep.wall_s:.2f} s for {m.steps} steps ({speed:.1f}x real time)")
     return "\n".join(lines)

@@ -17,7 +17,8 @@ class PreferredInput(str, Enum):
     """u^p of eq. 12."""
 
     PREFERRED = "preferred"    # the vehicle's preferred deflections δ_p (zero for flaps and tails): the paper's "0"
-    MIN_ENERGY = "min_energy"  # u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r − K u_0) about u_0 = δ_p: the paper's minimum-energy choice
+    MIN_ENERGY = "min_energy"  # u^p = u_0 + W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹(r − K u_0) about u_0 = δ_p: the paper's weighted minimum-
+    # energy choice, W⁻¹ = 1 on healthy surfaces and 0 on locked or floating ones (left at their lock)
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,10 @@ class MPCASettings:
     effectiveness_refresh_change: float = 1e-3  # refresh the QP matrices when ‖G − G_used‖/‖G_used‖ exceeds this
     # (G moves ~1e-5 per step in the closed loop, measured: the matrices refresh every ~100 steps, and a
     # refactorisation is the largest single cost of a step. The unallocated acceleration uses the current G.)
+    effectiveness_drift_correction: bool = True  # between refreshes, the target's preview is corrected by
+    # (G − G_used)δ̂ (target.current_effectiveness_reference), so the target sees the present G as eq. 11 does.
+    # False: the QPs see G as of the last refresh, each refresh steps the target by up to the refresh change,
+    # and the exact inverse answers with 25 Hz chatter (7.8× the surface travel in T1-2; the behaviour before)
     target: TargetSettings = field(default_factory=TargetSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     osqp: OsqpSettings = field(default_factory=OsqpSettings)

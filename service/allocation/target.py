@@ -30,6 +30,38 @@ Readings of the paper:
   x^r_i; the demand at k itself can no longer be met by this command.
 - Δ of eq. 13 is ``tightening_fraction`` times each limit's range, so a locked surface's ±0.05 deg band is
   tightened in proportion and never vanishes.
+- u^p of eq. 12 (``preferred_input``, default ``MIN_ENERGY``) is the paper's *weighted* minimum-energy input
+  W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹r with W⁻¹ = diag(1 on a healthy surface, 0 on a locked or floating one): a surface that no
+  longer follows commands is left at its lock (the band's centre). With W = I it asked the locked surface
+  for its share, the box refused it, and R_r then pulled the others toward a u^p that misses the preview:
+  a ridge compromise (target output residual p50 2.9e-3 rad of coordinated deflection in T2-1, 7e-8 nominal)
+  that cost 3.7× the nominal pitch-rate MSE with the right flap locked (8.1e-8 against 2.1e-8).
+- G between matrix refreshes (eq. 10-11 hold C_k = G(θ_k) C_act): K and H are rewritten only when G moves by
+  more than ``MPCASettings.effectiveness_refresh_change`` (0.1 %), so between refreshes they hold an older
+  G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
+  r_i − (G(θ_k) − G_used) δ̂_i, with δ̂ the last plan's positions, so the target meets the preview through
+  the present G to first order, as the paper's K_k does, and a refresh no longer steps the model.
+
+Why the commands chattered (measured on the closed loop before this reading): the target meets the preview
+exactly through the actuator model, i.e. it inverts the model over the horizon, and the ZOH discretisation of
+a second-order actuator has a sampling zero near −1 (−0.83 at ωn T_s = 0.4 to −0.97 at 0.1, ζ = 0.5-0.7),
+which the inverse turns into a pole: any step in what the target must meet rings at 25 Hz (the Nyquist
+frequency), decaying by about that zero per step, with amplitude ≈ step / C_act B (C_act B = 0.005-0.07).
+The step came from the refresh: G drifts about 1e-5 per step, so every ~100 steps the matrices jumped by
+0.1 % and the exact inverse answered with a burst (T1-2: all 11 bursts began at the 11 refresh steps;
+right flap 1.63, 0.83, 1.51, 0.96, … deg while the flap moved smoothly 1.13 → 1.30 deg). The tracking QP
+started each step on the target (x̄_0 < 5e-15) and returned ū = 0, which is why its weights did not reach
+it. With the correction, command travel is 1.00-1.02× surface travel in all 14 cases (7.8× in T1-2 before)
+and under 0.1 % of steps reverse a command by more than 0.1 deg (5-20 % on the worst surface before), with no
+new weight: the paper's cost and constraints are unchanged.
+
+Measured and not chosen (T1-2, T1-6, T2-4, T2-6, 25 s, without the correction): a penalty
+r_Δ‖u^r_i − u^r_{i−1}‖² in this QP smooths only by giving up tracking (r_Δ = 1: pitch-rate MSE 2×, travel
+still 1.4-4.8×; r_Δ = 10: clean, MSE 7×), a second difference likewise, u^p = each step's static inverse 6-11×
+the MSE; refreshing the matrices every step would remove the steps too, at a refactorisation per step. What
+the correction leaves: a step in the demand itself (or a failure mid-flight) still rings the exact inverse
+(a 0.1 rad/s² pitch step: −25, +29, −19, … deg commands, decaying by ~12 % a step); r_Δ would tame it only at a
+tracking cost (r_Δ = 0.1 with the correction: +14 % pitch MSE, the step still 87× the surface travel).
 
 The condensed form is used (rather than states as variables) because it has no equality rows: ADMM then
 needs about half the iterations on this problem (measured), and G enters only the dense Hessian block
@@ -45,6 +77,17 @@ from .actuator import ActuatorModel, prediction_matrices
 from .horizon import per_step
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import PreferredInput, TargetSettings
+
+
+def current_effectiveness_reference(reference: np.ndarray, planned_positions: np.ndarray, g_now: np.ndarray,
+                                    g_used: np.ndarray) -> np.ndarray:
+    """The preview the target must meet through the G_used in its matrices so that the present G(θ_k) meets
+    ``reference`` (eq. 10-11 with C_k = G(θ_k) C_act): r_i − (G(θ_k) − G_used) δ̂_i, i = 1..N (N, 3).
+
+    Exact to first order in the drift: G(θ_k)δ_i = G_used δ_i + (G(θ_k) − G_used)(δ̂_i + (δ_i − δ̂_i)), and the
+    term left out is (≤ 0.1 %) × (how far the new plan moves from the last). ``planned_positions`` δ̂ (N, m):
+    the last target's positions shifted one step (its last held), or x^r_0's where there is no plan yet."""
+    return reference - planned_positions @ (g_now - g_used).T
 
 
 class TargetProblem:
@@ -75,6 +118,7 @@ class TargetProblem:
         self.qp = QuadraticProgram(P=p_matrix, q=np.zeros(n), A=matrix, lb=np.full(rows, -INFINITY),
                                    ub=np.full(rows, INFINITY))
         self._k = self._h = None     # K = S_y C̄ Gamma, H = S_y C̄ Phi for the G in use
+        self._fixed = np.zeros(m, dtype=bool)   # surfaces that no longer follow commands (configure)
         self._x_start = np.zeros(nx)
 
     def tightened_limits(self, u_lower: np.ndarray, u_upper: np.ndarray):
@@ -86,13 +130,17 @@ class TargetProblem:
         x_hi = np.concatenate([u_upper - du, rate * (1 - 2 * f)])
         return u_lower + du, u_upper - du, x_lo, x_hi
 
-    def configure(self, g: np.ndarray, scale: np.ndarray, limits: tuple) -> None:
+    def configure(self, g: np.ndarray, scale: np.ndarray, limits: tuple, fixed: np.ndarray | None = None) -> None:
         """Write what changes only with G (refreshed) or the limits (failures): the Hessian block
-        2(P_r KᵀK + R_r I) with K = S_y C̄ Gamma, and the tightened ``limits`` from :meth:`tightened_limits`."""
+        2(P_r KᵀK + R_r I) with K = S_y C̄ Gamma, and the tightened ``limits`` from :meth:`tightened_limits`.
+        ``fixed`` (m,) marks the surfaces that no longer follow commands (locked, floating): the minimum-energy
+        u^p leaves them at their lock (W⁻¹ = 0 on them)."""
         qp, N, m, s = self.qp, self.horizon, self.model.m, self.settings
+        self._fixed = np.zeros(m, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
-        self._k_pinv = np.linalg.pinv(self._k)   # Kᵀ(KKᵀ)⁻¹ for the minimum-energy u^p
+        w_inv = np.tile(~self._fixed, N)           # diag(W⁻¹) of the weighted minimum-energy u^p
+        self._k_pinv = w_inv[:, None] * np.linalg.pinv(self._k * w_inv)   # W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹, cached with K
         self._hessian.write(qp.P, 2 * (s.output_slack_weight * self._k.T @ self._k + s.input_weight * np.eye(m * N)))
         self._scale = scale
         u_lo, u_hi, x_lo, x_hi = limits
@@ -115,12 +163,15 @@ class TargetProblem:
                         preferred_rad: np.ndarray) -> np.ndarray:
         """u^p (N, m) of eq. 12, after :meth:`configure`.
 
-        ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input (W = I) taken about the preferred
-        deflections u_0 = δ_p, u^p = u_0 + Kᵀ(KKᵀ)⁻¹(r_k − K u_0): it meets the preview exactly, so R_r only
-        resolves the redundancy and a reachable demand is met with no output error (with u^p = δ_p the
-        quadratic output penalty is a ridge regression against R_r and leaves a steady error). K⁺ is cached
-        with K. ``PREFERRED``: u^p = δ_p (the paper's "u^p = 0")."""
-        base = np.broadcast_to(np.clip(preferred_rad, limits[0], limits[1]), (self.horizon, preferred_rad.size))
+        ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input taken about the preferred
+        deflections u_0, u^p = u_0 + W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹(r_k − K u_0), W⁻¹ = diag(1 healthy, 0 locked or floating):
+        it meets the preview exactly with the surfaces that can move, so R_r only resolves the redundancy and a
+        reachable demand is met with no output error (with u^p = δ_p the quadratic output penalty is a ridge
+        regression against R_r and leaves a steady error). ``PREFERRED``: u^p = u_0 (the paper's "u^p = 0").
+        u_0 = δ_p clipped into the tightened box; on a fixed surface the centre of its band (where it is)."""
+        centre = 0.5 * (limits[0] + limits[1])
+        u_0 = np.where(self._fixed, centre, np.clip(preferred_rad, limits[0], limits[1]))
+        base = np.broadcast_to(u_0, (self.horizon, preferred_rad.size))
         if self.settings.preferred_input == PreferredInput.PREFERRED:
             return base
         residual = (reference * self._scale).ravel() - self._h @ x_start - self._k @ base.ravel()
