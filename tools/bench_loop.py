@@ -131,26 +131,28 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
     return report
 
 
+def _row(name: str, r: dict) -> str:
+    return (f"{name:<32} {r['steps']:>6} " + " ".join(f"{r[k]:>7.3f}" for k in ("p50_ms", "p99_ms", "p999_ms",
+                                                                                "max_ms")))
+
+
 def print_report(report: dict) -> None:
     print(f"scenario {report['scenario']}; demand->command latency over Zenoh on loopback")
-    print(f"{'configuration':<22} {'path':<9} {'steps':>6} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}  notes")
+    print(f"{'configuration, path':<32} {'steps':>6} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}  notes")
     for c in report["configurations"]:
         name = f"load {c['load']}, " + ("no priority" if c["rt_priority"] is None else f"FIFO {c['rt_priority']}")
         for clock in ("lockstep", "realtime"):
             r = c[clock]
-            print(f"{name:<22} {clock:<9} {r['steps']:>6} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} "
-                  f"{r['p999_ms']:>7.3f} {r['max_ms']:>7.3f}  late {r['late']}, lost {r['lost']}, "
+            print(_row(f"{name:<22} {clock}", r) + f"  late {r['late']}, lost {r['lost']}, "
                   f"deadline misses {r['deadline_misses']}, fallbacks {r['fallbacks']}")
             stages = r["allocator_stages_us"]
             if stages:
-                print(f"{'':<22} {'':<9} allocator p50/p99 us: " + ", ".join(
+                print(f"{'':<32} allocator p50/p99 us: " + ", ".join(
                     f"{k} {v['p50_us']:.0f}/{v['p99_us']:.0f}" for k, v in stages.items())
                       + f"; simulator encode {r['simulator_stages_ms']['encode']['p50_ms'] * 1e3:.0f} us, "
                       f"wake {r['simulator_stages_ms']['wake']['p50_ms'] * 1e3:.0f} us")
     for name in ("inprocess_wire_step", "allocator_step"):
-        r = report[name]
-        print(f"{name:<32} {r['steps']:>6} {r['p50_ms']:>7.3f} {r['p99_ms']:>7.3f} {r['p999_ms']:>7.3f} "
-              f"{r['max_ms']:>7.3f}")
+        print(_row(name, report[name]))
     print(f"wire overhead (codec + monitor) at p50: {report['wire_overhead_p50_ms'] * 1e3:.0f} us")
 
 

@@ -71,16 +71,17 @@ class ActuatorModel:
     command limits (the position limits).
     """
 
-    a: np.ndarray
-    b: np.ndarray
-    c_act: np.ndarray
-    dt_s: float
-    u_lower: np.ndarray
+    a: np.ndarray                 # (2m, 2m) discrete state matrix (eq. 7)
+    b: np.ndarray                 # (2m, m) discrete input matrix
+    c_act: np.ndarray             # (m, 2m) position output: δ = C_act x
+    dt_s: float                   # T_s of the discretisation
+    u_lower: np.ndarray           # command (position) limits, rad
     u_upper: np.ndarray
-    rate_max_rad_s: np.ndarray
+    rate_max_rad_s: np.ndarray    # rate limits, rad/s
 
     @property
     def m(self) -> int:
+        """Number of surfaces."""
         return self.b.shape[1]
 
     @property
