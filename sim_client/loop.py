@@ -1,25 +1,28 @@
-"""The closed loop, in-process (DESIGN.md §1-§3): truth vehicle and actuators, controller, predictor, allocator.
+"""The closed loop, in-process (docs/design.md): truth vehicle and actuators, controller, predictor, allocator.
 
-At each step k (T_s = 0.02 s, t_k = k T_s):
+The truth vehicle is a flight dynamics model behind ``sim_client.fdm.FlightDynamics``: the project's analytic
+vehicle (default) or a JSBSim aircraft (``fdm="jsbsim"``). At each step k (T_s = 0.02 s, t_k = k T_s):
 
 1. failures due by t_k are applied to the truth and reported to the allocator (``set_failure``) at once (the paper
    assumes immediate detection); a LOCKED failure with NaN position locks in place and is reported with the
    measured position;
-2. the sim measures ω, α, β and the actuator state [δ; δ̇];
-3. identification at δ_k gives the healthy G and the intercept ε (eq. 3, ``TruthAero.identify``);
-4. the controller computes y_des(k) (eq. 4) and the predictor its preview y_des(k+1..k+N) (§III.C);
+2. the sim measures ω, α, β (``fdm.measure``) and the actuator state [δ; δ̇];
+3. identification at δ_k gives the healthy G and the intercept ε (eq. 3, ``fdm.identify``);
+4. the controller computes y_des(k) (eq. 4, with ``fdm.f``) and the predictor its preview y_des(k+1..k+N) (§III.C);
 5. the allocator gets ``Demand(y_des, G, preview, [δ; δ̇], sequence=k)`` and answers a command;
-6. the command is held over the step (ZOH) on the truth actuators (1 ms substeps) and the rigid body is
-   integrated with RK4 (default 2 substeps of 10 ms, the surface moment sampled from the actuator trajectory).
+6. the command is held over the step (ZOH) on the truth actuators (1 ms substeps) and the FDM flies the step with
+   the surfaces on that trajectory (``fdm.advance``; the analytic one: RK4, default 2 substeps of 10 ms, the
+   surface moment sampled from the actuator trajectory).
 
-Initial condition: ω = 0, α = α_0, β = 0, the reference model at rest, surfaces at their preferred deflections
-(which trim the healthy vehicle exactly, see ``sim_client.aero``). Failures due at t = 0 are applied first (the
-surface placed at its lock position, a floating one at −α_0) and, with ``trim_initial`` (default), the healthy
-surfaces are then re-trimmed (minimum-norm change, Gauss-Newton on the truth) so that the run starts in
-equilibrium: the failure happened before the segment, as the paper's shrunk-limits model implies.
+Initial condition: the FDM's start (analytic: ω = 0, α = α_0, β = 0; JSBSim: trimmed level flight), the reference
+model at rest, surfaces at ``fdm.initial_deflection()`` (analytic: the preferred deflections, which trim the healthy
+vehicle exactly, see ``sim_client.aero``; JSBSim: its trim). Failures due at t = 0 are applied first (the surface
+placed at its lock position, a floating one at −α) and, with ``trim_initial`` (default), the healthy surfaces are
+then re-trimmed (``fdm.trim``: minimum-norm changes) so that the run starts in equilibrium: the failure happened
+before the segment, as the paper's shrunk-limits model implies.
 
 Metrics: the error is ω_m − ω (reference-model output minus actual, rad/s), sampled at t_k. The run stops, marked
-unstable, as soon as a body rate leaves ±3 rad/s (DESIGN.md §3) or the state stops being finite.
+unstable, as soon as a body rate leaves ±3 rad/s or the state stops being finite.
 """
 from __future__ import annotations
 
@@ -33,10 +36,10 @@ import numpy as np
 from service.allocation.types import AllocationResult, Demand, Failure, FailureKind
 from service.vehicle import Vehicle
 from sim_client.actuators import TruthActuators
-from sim_client.aero import TruthAero, effectiveness_scale
+from sim_client.aero import Identification, effectiveness_scale
 from sim_client.command import rate_command
-from sim_client.controller import HORIZON, TS, FlightController, Gains, Predictor
-from sim_client.rigid_body import RigidBody
+from sim_client.controller import HORIZON, TS, ControlOutput, FlightController, Gains, Predictor
+from sim_client.fdm import FlightDynamics, initial_trim, make_fdm
 from sim_client.scenarios import Scenario, scenario_vehicle
 
 __all__ = ["AllocatorLink", "StepObserver", "Metrics", "RunResult", "run", "scenario_vehicle", "compute_metrics",
@@ -143,146 +146,172 @@ def compute_metrics(t: np.ndarray, omega_m: np.ndarray, omega: np.ndarray, compu
                    steps=steps)
 
 
-def initial_trim(aero: TruthAero, act: TruthActuators, scale: np.ndarray, iterations: int = 10) -> np.ndarray:
-    """Deflections that zero the acceleration at ω = 0, α = α_0, β = 0, moving only healthy surfaces.
+class _Failures:
+    """The scenario's failures as the run reaches them: applied to the truth actuators, reported to the allocator
+    and the observer; keeps the LOSS scale s of the surfaces (``effectiveness_scale``)."""
 
-    Gauss-Newton with the minimum-norm step on the truth g (failures applied), clipped to the limits; starts from
-    the actuators' present deflections. Returns the (m,) deflection; the residual is left if the limits bind.
-    """
-    delta = act.delta.copy()
-    free = ~(act.locked | act.floating)
-    if not free.any():
-        return delta
-    f0 = aero.f(np.zeros(3), aero.alpha0, 0.0)
-    for _ in range(iterations):
-        resid = f0 + aero.control_accel(delta, scale)
-        if np.max(np.abs(resid)) < 1e-12:
-            break
-        jac = aero.control_accel_jacobian(delta, scale)[:, free]
-        step = np.linalg.lstsq(jac, -resid, rcond=None)[0]
-        delta[free] = np.clip(delta[free] + step, act.lower[free], act.upper[free])
-    return delta
+    def __init__(self, scenario: Scenario, m: int, act: TruthActuators, allocator: AllocatorLink,
+                 observer: StepObserver | None):
+        self.pending = sorted(scenario.failures, key=lambda tf: tf[0])
+        self.act, self.allocator, self.observer, self.m = act, allocator, observer, m
+        self.active: dict[int, Failure] = {}
+        self.reported: list[tuple[float, Failure]] = []
+        self.scale = np.ones(m)
+
+    def apply_due(self, t_now: float) -> None:
+        while self.pending and self.pending[0][0] <= t_now + 1e-9:
+            t_f, failure = self.pending.pop(0)
+            pos = self.act.apply_failure(failure)
+            if failure.kind == FailureKind.LOCKED:
+                failure = Failure(surface=failure.surface, kind=failure.kind, position_rad=pos,
+                                  loss_fraction=failure.loss_fraction)
+            self.active[failure.surface] = failure
+            self.scale = effectiveness_scale(self.active, self.m)
+            self.allocator.set_failure(failure)
+            self.reported.append((t_now, failure))
+            if self.observer is not None:
+                self.observer.failure(t_now, failure)
+
+
+class _Record:
+    """The recorded arrays, one row per step k, and the RunResult built from them."""
+
+    def __init__(self, n: int, m: int, horizon: int):
+        self.t = TS * np.arange(n)
+        self.vec = {key: np.full((n, 3), np.nan) for key in ("omega_m", "omega", "y_des", "intercept",
+                                                              "control_accel")}
+        self.alpha, self.beta = np.full(n, np.nan), np.full(n, np.nan)
+        self.cmd, self.defl, self.rate = (np.full((n, m), np.nan) for _ in range(3))
+        self.preview = np.full((n, horizon, 3), np.nan)
+        self.compute, self.call = np.zeros(n), np.zeros(n)
+        self.methods: list[str] = []
+
+    def step(self, k: int, out: ControlOutput, omega, alpha: float, beta: float, ident: Identification,
+             command: np.ndarray, x_meas: np.ndarray, preview: np.ndarray, result: AllocationResult,
+             call: float) -> None:
+        m = len(command)
+        v = self.vec
+        v["omega_m"][k], v["omega"][k], v["y_des"][k] = out.omega_m, omega, out.y_des
+        v["intercept"][k], v["control_accel"][k] = ident.intercept, ident.control_accel
+        self.alpha[k], self.beta[k] = alpha, beta
+        self.cmd[k], self.defl[k], self.rate[k] = command, x_meas[:m], x_meas[m:]
+        self.preview[k] = preview
+        self.compute[k], self.call[k] = result.compute_time_s, call
+        self.methods.append(result.method)
+
+    def result(self, scenario: Scenario, omega_cmd: np.ndarray, steps: int, unstable: bool, t_unstable,
+               reported, wall: float, alloc_time: float) -> RunResult:
+        cut, v = slice(0, steps), self.vec
+        metrics = compute_metrics(self.t[cut], v["omega_m"][cut], v["omega"][cut], self.compute[cut], unstable,
+                                  t_unstable, self.call[cut])
+        return RunResult(scenario=scenario, metrics=metrics, t=self.t[cut], omega_cmd=omega_cmd[cut],
+                         omega_m=v["omega_m"][cut], omega=v["omega"][cut], alpha=self.alpha[cut],
+                         beta=self.beta[cut], y_des=v["y_des"][cut], intercept=v["intercept"][cut],
+                         control_accel=v["control_accel"][cut], command=self.cmd[cut], deflection=self.defl[cut],
+                         rate=self.rate[cut], preview=self.preview[cut], compute_time_s=self.compute[cut],
+                         call_time_s=self.call[cut], method=tuple(self.methods), failures=tuple(reported),
+                         wall_time_s=wall, sim_time_s=wall - alloc_time)
+
+
+def _start(model: FlightDynamics, act: TruthActuators, failures: _Failures, trim_initial: bool) -> None:
+    """Surfaces at the FDM's start, failures due at t = 0 applied, floating surfaces at −α, then the re-trim."""
+    act.reset(model.initial_deflection())
+    failures.apply_due(0.0)
+    alpha = model.measure()[1]
+    if act.floating.any():
+        d0 = act.delta.copy()
+        d0[act.floating] = np.clip(-alpha, act.lower, act.upper)[act.floating]
+        act.reset(d0)
+    if trim_initial:
+        act.reset(model.trim(act.delta, ~(act.locked | act.floating), act.lower, act.upper, failures.scale))
+
+
+def _allocate(allocator: AllocatorLink, demand: Demand, k: int, m: int) -> tuple[AllocationResult, np.ndarray,
+                                                                                    float]:
+    """The allocator's answer, its checked command (m,) and the wall time of the call."""
+    c0 = time.perf_counter()
+    result = allocator.step(demand)
+    call = time.perf_counter() - c0
+    command = np.asarray(result.command_rad, dtype=float)
+    if command.shape != (m,) or not np.all(np.isfinite(command)):
+        raise ValueError(f"allocator command at step {k} = {command!r}: expected {m} finite values")
+    return result, command, call
+
+
+def _diverged(model: FlightDynamics) -> bool:
+    omega, alpha, beta = model.measure()
+    p, q, r = omega.tolist()
+    return (not all(map(math.isfinite, (p, q, r, alpha, beta)))
+            or max(abs(p), abs(q), abs(r)) > UNSTABLE_RATE_RAD_S)
 
 
 def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None = None,
         vehicle: Vehicle | None = None, progress: Callable[[float, float], None] | None = None, *,
         ideal_actuators: bool = False, trim_initial: bool = True, predict_flow_angles: bool = False,
         gains: Gains | None = None, actuator_substeps: int = 20, rk4_substeps: int = 2,
-        observer: StepObserver | None = None) -> RunResult:
+        observer: StepObserver | None = None, fdm: str | FlightDynamics = "analytic") -> RunResult:
     """Run one scenario in closed loop with ``allocator`` and return metrics and recorded arrays.
 
     ``vehicle``: the base vehicle (default: the default vehicle file); the run uses
     ``scenario_vehicle(scenario, vehicle)``, which the caller must also have built the allocator from.
     ``progress(t_s, duration_s)`` is called once per simulated second and at the end.
-    ``ideal_actuators``: δ = δ_cmd at once (tests). ``predict_flow_angles``: see ``Predictor``.
+    ``ideal_actuators``: δ = δ_cmd at once (tests). ``predict_flow_angles``: see ``Predictor`` (analytic FDM only).
     ``actuator_substeps`` must be a multiple of 2·``rk4_substeps`` (RK4 samples the actuator trajectory).
     ``observer``: told of each failure and recorded step (``StepObserver``), e.g. live Rerun telemetry.
+    ``fdm``: the truth vehicle, a name of ``sim_client.fdm.FDM_NAMES`` (built for this run's vehicle and closed
+    after it) or a ``FlightDynamics`` the caller built from ``scenario_vehicle(scenario, vehicle)``.
     """
     wall0 = time.perf_counter()
     veh = scenario_vehicle(scenario, vehicle)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
-    if actuator_substeps % (2 * rk4_substeps):
-        raise ValueError(f"actuator_substeps = {actuator_substeps}: must be a multiple of 2·rk4_substeps = "
-                         f"{2 * rk4_substeps}")
-    ts, N, m = TS, HORIZON, veh.m
+    model = make_fdm(fdm, veh, TS, actuator_substeps, rk4_substeps) if isinstance(fdm, str) else fdm
+    if predict_flow_angles and not hasattr(model, "z_alpha"):
+        raise ValueError(f"predict_flow_angles: the {model.name} FDM has no small-angle flow model to propagate")
+    try:
+        act = TruthActuators(veh, ts=TS, substeps=actuator_substeps, ideal=ideal_actuators)
+        failures = _Failures(scenario, veh.m, act, allocator, observer)
+        _start(model, act, failures, trim_initial)
+        return _fly(scenario, allocator, model, act, failures, duration, progress, gains, predict_flow_angles,
+                    observer, wall0)
+    finally:
+        if isinstance(fdm, str):
+            model.close()
+
+
+def _fly(scenario, allocator, model, act, failures, duration, progress, gains, predict_flow_angles, observer,
+         wall0) -> RunResult:
+    """The steps of :func:`run` (module docstring), from the trimmed start to the end or the first divergence."""
+    ts, N, m = TS, HORIZON, act.m
     n = int(round(duration / ts))
-    aero = TruthAero(veh)
-    body = RigidBody(aero)
-    act = TruthActuators(veh, ts=ts, substeps=actuator_substeps, ideal=ideal_actuators)
-    ctrl = FlightController(aero, ts=ts, gains=gains)
-    pred = Predictor(aero, ts=ts, k_m=ctrl.gains.k_m, horizon=N, propagate_flow_angles=predict_flow_angles)
+    ctrl = FlightController(model, ts=ts, gains=gains)
+    pred = Predictor(model, ts=ts, k_m=ctrl.gains.k_m, horizon=N, propagate_flow_angles=predict_flow_angles)
     cmd_table = rate_command(ts * np.arange(n + N + 1))
-    sample_idx = np.linspace(0, actuator_substeps, 2 * rk4_substeps + 1).round().astype(int)
-
-    rec_t = ts * np.arange(n)
-    rec = {key: np.full((n, 3), np.nan) for key in ("omega_m", "omega", "y_des", "intercept", "control_accel")}
-    rec_alpha, rec_beta = np.full(n, np.nan), np.full(n, np.nan)
-    rec_cmd, rec_defl, rec_rate = (np.full((n, m), np.nan) for _ in range(3))
-    rec_prev = np.full((n, N, 3), np.nan)
-    rec_ct, rec_call = np.zeros(n), np.zeros(n)
-    methods: list[str] = []
-    reported: list[tuple[float, Failure]] = []
-
-    failures: dict[int, Failure] = {}
-    pending = sorted(scenario.failures, key=lambda tf: tf[0])
-    scale = np.ones(m)
-
-    def apply_due(t_now: float) -> None:
-        nonlocal scale
-        while pending and pending[0][0] <= t_now + 1e-9:
-            t_f, failure = pending.pop(0)
-            pos = act.apply_failure(failure)
-            if failure.kind == FailureKind.LOCKED:
-                failure = Failure(surface=failure.surface, kind=failure.kind, position_rad=pos,
-                                  loss_fraction=failure.loss_fraction)
-            failures[failure.surface] = failure
-            scale = effectiveness_scale(failures, m)
-            allocator.set_failure(failure)
-            reported.append((t_now, failure))
-            if observer is not None:
-                observer.failure(t_now, failure)
-
-    state = (0.0, 0.0, 0.0, aero.alpha0, 0.0)
-    apply_due(0.0)
-    if act.floating.any():
-        d0 = act.delta.copy()
-        d0[act.floating] = np.clip(-aero.alpha0, act.lower, act.upper)[act.floating]
-        act.reset(d0)
-    if trim_initial:
-        act.reset(initial_trim(aero, act, scale))
-
-    unstable, t_unstable, steps = False, None, n
-    alloc_time = 0.0
+    rec = _Record(n, m, N)
+    unstable, t_unstable, steps, alloc_time = False, None, n, 0.0
     for k in range(n):
-        t_k = rec_t[k]
+        t_k = rec.t[k]
         if k:
-            apply_due(t_k)
-        omega = np.array(state[:3])
-        alpha, beta = state[3], state[4]
-        ident = aero.identify(act.delta, scale)
+            failures.apply_due(t_k)
+        omega, alpha, beta = model.measure()
+        ident = model.identify(act.delta, failures.scale)
         out = ctrl.step(cmd_table[k], omega, alpha, beta, ident.intercept)
         preview = pred.preview(cmd_table[k:k + N + 1], out.omega_m, alpha, beta, ident.intercept, out.y_des)
         x_meas = act.state
         demand = Demand(y_des=out.y_des, effectiveness=ident.effectiveness, preview=preview,
                         actuator_state=x_meas, sequence=k)
-        c0 = time.perf_counter()
-        result = allocator.step(demand)
-        call = time.perf_counter() - c0
+        result, command, call = _allocate(allocator, demand, k, m)
         alloc_time += call
-        command = np.asarray(result.command_rad, dtype=float)
-        if command.shape != (m,) or not np.all(np.isfinite(command)):
-            raise ValueError(f"allocator command at step {k} = {command!r}: expected {m} finite values")
-
-        rec["omega_m"][k], rec["omega"][k], rec["y_des"][k] = out.omega_m, omega, out.y_des
-        rec["intercept"][k], rec["control_accel"][k] = ident.intercept, ident.control_accel
-        rec_alpha[k], rec_beta[k] = alpha, beta
-        rec_cmd[k], rec_defl[k], rec_rate[k] = command, x_meas[:m], x_meas[m:]
-        rec_prev[k] = preview
-        rec_ct[k], rec_call[k] = result.compute_time_s, call
-        methods.append(result.method)
+        rec.step(k, out, omega, alpha, beta, ident, command, x_meas, preview, result, call)
         if observer is not None:
             observer.step(k, t_k, cmd_table[k], out.omega_m, omega, out.y_des, ident.intercept, ident.control_accel,
                           command, x_meas[:m], result, call)
-
-        traj = act.step(command, alpha)
-        g_samples = aero.control_accel(traj[sample_idx], scale)
-        state = body.step(state, ts, g_samples)
-        if not all(map(math.isfinite, state)) or max(abs(state[0]), abs(state[1]), abs(state[2])) > UNSTABLE_RATE_RAD_S:
+        model.advance(act.step(command, alpha), failures.scale)
+        if _diverged(model):
             unstable, t_unstable, steps = True, float(t_k + ts), k + 1
             break
         if progress is not None and (k + 1) % 50 == 0:
             progress((k + 1) * ts, duration)
     if progress is not None:
         progress(steps * ts, duration)
-
-    cut = slice(0, steps)
-    metrics = compute_metrics(rec_t[cut], rec["omega_m"][cut], rec["omega"][cut], rec_ct[cut], unstable, t_unstable,
-                              rec_call[cut])
     wall = time.perf_counter() - wall0
-    return RunResult(scenario=scenario, metrics=metrics, t=rec_t[cut], omega_cmd=cmd_table[:n][cut],
-                     omega_m=rec["omega_m"][cut], omega=rec["omega"][cut], alpha=rec_alpha[cut], beta=rec_beta[cut],
-                     y_des=rec["y_des"][cut], intercept=rec["intercept"][cut],
-                     control_accel=rec["control_accel"][cut], command=rec_cmd[cut], deflection=rec_defl[cut],
-                     rate=rec_rate[cut], preview=rec_prev[cut], compute_time_s=rec_ct[cut],
-                     call_time_s=rec_call[cut], method=tuple(methods), failures=tuple(reported),
-                     wall_time_s=wall, sim_time_s=wall - alloc_time)
+    return rec.result(scenario, cmd_table[:n], steps, unstable, t_unstable, failures.reported, wall, alloc_time)
