@@ -3,6 +3,23 @@
 A vehicle file holds angles in degrees (keys ending ``_deg``); everything returned here is SI and radians.
 Validation happens once, here, at the boundary: a bad file raises :class:`VehicleFileError` naming the key
 and the value, and nothing downstream re-checks it.
+
+Optional: a ``[jsbsim]`` section names the JSBSim aircraft the simulator flies as its truth (``mpca-sim --fdm
+jsbsim``) and the trim condition; then every ``[[surface]]`` also names the JSBSim property it drives::
+
+    [jsbsim]
+    model = "f22"                      # aircraft directory of the installed jsbsim package
+    altitude_m = 4572.0                # trim condition: altitude above sea level,
+    airspeed_m_s = 193.0               # true airspeed, level flight, engines running
+    integration_step_s = 0.005         # JSBSim's step (must divide the 0.02 s control step)
+
+    [[surface]]
+    ...
+    jsbsim_property = "fcs/elevator-pos-rad"
+    jsbsim_unit = "rad"                # rad | deg | norm
+    jsbsim_deg_per_unit = 20.0         # norm only: the deflection (deg) a normalised position of 1 stands for
+
+The allocator never reads these keys; without ``[jsbsim]`` no surface may carry them.
 """
 from __future__ import annotations
 
@@ -17,6 +34,7 @@ import numpy as np
 DEFAULT_VEHICLE = Path(__file__).resolve().parent.parent / "schemas" / "vehicles" / "x40a.toml"
 MAX_SURFACES = 8  # the wire carries at most eight surfaces (DESIGN.md §5)
 SURFACE_GROUPS = ("wing", "tail", "body")  # the W, T, B columns of the paper's tables
+JSBSIM_UNITS = ("rad", "deg", "norm")       # units of a JSBSim surface position property
 
 
 class VehicleFileError(ValueError):
@@ -39,6 +57,19 @@ class Surface:
     cm_per_rad: float
     cn_per_rad: float
     cm_quadratic_per_rad2: float
+    jsbsim_property: str | None = None   # the JSBSim property this surface drives (vehicles with [jsbsim])
+    jsbsim_unit: str | None = None       # its unit: rad | deg | norm
+    jsbsim_per_rad: float = 1.0          # property units per radian of deflection
+
+
+@dataclass(frozen=True)
+class JSBSimModel:
+    """The ``[jsbsim]`` section: which JSBSim aircraft flies as the truth, and its trim condition (SI)."""
+
+    model: str
+    altitude_m: float
+    airspeed_m_s: float
+    integration_step_s: float
 
 
 @dataclass(frozen=True)
@@ -58,6 +89,7 @@ class Vehicle:
     aero: dict
     deflection_falloff_rad: float
     surfaces: tuple[Surface, ...]
+    jsbsim: JSBSimModel | None = None
 
     @property
     def m(self) -> int:
@@ -128,6 +160,9 @@ _SECTIONS = {
 _SURFACE_KEYS = {"name": str, "group": str, "min_deg": "number", "max_deg": "number", "rate_max_deg_s": "positive",
                  "preferred_deg": "number", "zeta": "positive", "omega_n_rad_s": "positive", "cl_per_rad": "number",
                  "cm_per_rad": "number", "cn_per_rad": "number", "cm_quadratic_per_rad2": "number"}
+_JSBSIM_KEYS = {"model": str, "altitude_m": "number", "airspeed_m_s": "positive", "integration_step_s": "positive"}
+_JSBSIM_SURFACE_KEYS = {"jsbsim_property": str, "jsbsim_unit": str}
+_JSBSIM_NORM_KEY = "jsbsim_deg_per_unit"
 
 
 def _checked(table: dict, spec: dict, where: str) -> dict:
@@ -150,8 +185,34 @@ def _checked(table: dict, spec: dict, where: str) -> dict:
     return table
 
 
-def _surface(table: dict, where: str) -> Surface:
-    t = _checked(table, _SURFACE_KEYS, where)
+def _jsbsim_surface(table: dict, where: str, with_jsbsim: bool) -> dict:
+    """The surface's JSBSim fields (``Surface`` keyword arguments); the keys are required with a [jsbsim]
+    section and refused without one."""
+    given = {k: table[k] for k in (*_JSBSIM_SURFACE_KEYS, _JSBSIM_NORM_KEY) if k in table}
+    if not with_jsbsim:
+        if given:
+            raise VehicleFileError(f"{where}.{next(iter(given))} = {next(iter(given.values()))!r}: "
+                                   "a JSBSim key without a [jsbsim] section")
+        return {}
+    spec = dict(_JSBSIM_SURFACE_KEYS)
+    if given.get("jsbsim_unit") == "norm":
+        spec[_JSBSIM_NORM_KEY] = "positive"
+    elif _JSBSIM_NORM_KEY in given:
+        raise VehicleFileError(f"{where}.{_JSBSIM_NORM_KEY} = {given[_JSBSIM_NORM_KEY]!r}: only for "
+                               f'jsbsim_unit = "norm" (found {given.get("jsbsim_unit")!r})')
+    t = _checked(given, spec, where)
+    if t["jsbsim_unit"] not in JSBSIM_UNITS:
+        raise VehicleFileError(f"{where}.jsbsim_unit = {t['jsbsim_unit']!r}: expected one of {JSBSIM_UNITS}")
+    per_rad = {"rad": 1.0, "deg": math.degrees(1.0)}.get(t["jsbsim_unit"])
+    if per_rad is None:
+        per_rad = 1.0 / math.radians(t[_JSBSIM_NORM_KEY])
+    return {"jsbsim_property": t["jsbsim_property"], "jsbsim_unit": t["jsbsim_unit"], "jsbsim_per_rad": per_rad}
+
+
+def _surface(table: dict, where: str, with_jsbsim: bool = False) -> Surface:
+    jsbsim = _jsbsim_surface(table, where, with_jsbsim)
+    t = _checked({k: v for k, v in table.items() if k not in _JSBSIM_SURFACE_KEYS and k != _JSBSIM_NORM_KEY},
+                 _SURFACE_KEYS, where)
     if t["group"] not in SURFACE_GROUPS:
         raise VehicleFileError(f"{where}.group = {t['group']!r}: expected one of {SURFACE_GROUPS}")
     if not t["min_deg"] < t["max_deg"]:
@@ -164,12 +225,23 @@ def _surface(table: dict, where: str) -> Surface:
                    rate_max_rad_s=rad(t["rate_max_deg_s"]), preferred_rad=rad(t["preferred_deg"]),
                    zeta=float(t["zeta"]), omega_n_rad_s=float(t["omega_n_rad_s"]),
                    cl_per_rad=float(t["cl_per_rad"]), cm_per_rad=float(t["cm_per_rad"]),
-                   cn_per_rad=float(t["cn_per_rad"]), cm_quadratic_per_rad2=float(t["cm_quadratic_per_rad2"]))
+                   cn_per_rad=float(t["cn_per_rad"]), cm_quadratic_per_rad2=float(t["cm_quadratic_per_rad2"]),
+                   **jsbsim)
+
+
+def _jsbsim_model(data: dict, source: str) -> JSBSimModel | None:
+    if "jsbsim" not in data:
+        return None
+    if not isinstance(data["jsbsim"], dict):
+        raise VehicleFileError(f"{source}: jsbsim = {data['jsbsim']!r}: expected a table [jsbsim]")
+    t = _checked(data["jsbsim"], _JSBSIM_KEYS, f"{source}: jsbsim")
+    return JSBSimModel(model=t["model"], altitude_m=float(t["altitude_m"]), airspeed_m_s=float(t["airspeed_m_s"]),
+                       integration_step_s=float(t["integration_step_s"]))
 
 
 def parse_vehicle(data: dict, source: str = "<vehicle>") -> Vehicle:
     """Validate a parsed vehicle file and build a :class:`Vehicle` (degrees converted to radians)."""
-    unknown = sorted(set(data) - set(_SECTIONS) - {"surface"})
+    unknown = sorted(set(data) - set(_SECTIONS) - {"surface", "jsbsim"})
     if unknown:
         raise VehicleFileError(f"{source}: unknown section(s) {unknown}")
     sec = {}
@@ -185,10 +257,14 @@ def parse_vehicle(data: dict, source: str = "<vehicle>") -> Vehicle:
             raise VehicleFileError(f"{source}: surface[{i}] = {entry!r}: expected a [[surface]] table")
     if len(surfaces_raw) > MAX_SURFACES:
         raise VehicleFileError(f"{source}: {len(surfaces_raw)} surfaces; at most {MAX_SURFACES} are supported")
-    surfaces = tuple(_surface(s, f"{source}: surface[{i}]") for i, s in enumerate(surfaces_raw))
+    jsbsim = _jsbsim_model(data, source)
+    surfaces = tuple(_surface(s, f"{source}: surface[{i}]", jsbsim is not None) for i, s in enumerate(surfaces_raw))
     names = [s.name for s in surfaces]
     if len(set(names)) != len(names):
         raise VehicleFileError(f"{source}: surface names repeat: {names}")
+    props = [s.jsbsim_property for s in surfaces if s.jsbsim_property is not None]
+    if len(set(props)) != len(props):
+        raise VehicleFileError(f"{source}: surface jsbsim_property repeats: {props}")
     m = sec["mass"]
     inertia = np.array([[m["ixx_kg_m2"], 0.0, -m["ixz_kg_m2"]],
                         [0.0, m["iyy_kg_m2"], 0.0],
@@ -201,7 +277,8 @@ def parse_vehicle(data: dict, source: str = "<vehicle>") -> Vehicle:
                    chord_m=float(geo["chord_m"]), dynamic_pressure_pa=float(fc["dynamic_pressure_pa"]),
                    speed_m_s=float(fc["speed_m_s"]), alpha_rad=math.radians(fc["alpha_deg"]),
                    aero={k: float(v) for k, v in sec["aero"].items()},
-                   deflection_falloff_rad=math.radians(sec["truth"]["deflection_falloff_deg"]), surfaces=surfaces)
+                   deflection_falloff_rad=math.radians(sec["truth"]["deflection_falloff_deg"]), surfaces=surfaces,
+                   jsbsim=jsbsim)
 
 
 def load_vehicle(path: str | Path = DEFAULT_VEHICLE) -> Vehicle:
