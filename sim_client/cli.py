@@ -32,6 +32,7 @@ from pathlib import Path
 
 from service.vehicle import DEFAULT_VEHICLE, VehicleFileError
 from service.zenoh_session import DEFAULT_ENDPOINT
+from sim_client.fdm import FDM_NAMES
 from sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
 from service.allocation.settings import MPCASettings, TrackingSolver
@@ -67,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                "Metrics: error = reference-model rate minus body rate; MSE in (rad/s)^2, max errors in rad/s "
                "(deg/s in brackets); 'unstable' = a body rate left +-3 rad/s (the run stops there).\n"
                "Exit codes: 0 done (also when unstable), 2 bad usage / unknown scenario / bad file, 130 interrupted.")
-    src = p.add_mutually_exclusive_group(required=True)
+    src = p.add_mutually_exclusive_group()   # one of them, except with --fdm jsbsim (default T1-1 there)
     src.add_argument("--scenario", metavar="ID",
                      help="built-in case: T1-1..T1-6 (Table 1, nominal) or T2-1..T2-8 (Table 2, failures); "
                           "list below")
@@ -92,6 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how long to wait for the allocator's liveliness before giving up (default: %(default)s)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
                    help="simulated time in s (default: the scenario's duration_s, 50 s for the built-in cases)")
+    p.add_argument("--fdm", choices=FDM_NAMES, default="analytic",
+                   help="the truth vehicle: analytic (the project's own model, default) or jsbsim (the JSBSim "
+                        "aircraft the vehicle file's [jsbsim] section names, its FCS bypassed, trimmed; without "
+                        "--scenario/--scenario-file it flies T1-1's actuators)")
     p.add_argument("--vehicle", type=Path, metavar="FILE.toml",
                    help=f"base vehicle file (default: {DEFAULT_VEHICLE.relative_to(DEFAULT_VEHICLE.parents[2])}); "
                         "the scenario sets its actuators' zeta and omega_n")
@@ -155,6 +160,7 @@ def format_summary(rep: CaseReport) -> str:
     m = rep.result.metrics
     sc = rep.scenario
     lines = [f"scenario    {sc.id}" + (f"  ({sc.description})" if sc.description else ""),
+             *([f"fdm         {rep.fdm_start}"] if rep.fdm_start else []),
              f"allocator   {rep.allocator}   duration {rep.duration_s:g} s   predict flow angles "
              f"{'on' if rep.predict_flow_angles else 'off'}"]
     for t_f, f in rep.result.failures:
@@ -249,6 +255,14 @@ def _load(args) -> tuple:
         raise UsageError(f"cannot read vehicle file {args.vehicle}: {err.strerror or err}") from None
     except UnicodeDecodeError:
         raise UsageError(f"bad vehicle file: {args.vehicle}: not UTF-8 text") from None
+    if args.fdm == "jsbsim" and base.jsbsim is None:
+        raise UsageError(f"--fdm jsbsim: vehicle {base.name} has no [jsbsim] section (e.g. schemas/vehicles/f22.toml)")
+    if args.fdm == "jsbsim" and args.predict_flow_angles:
+        raise UsageError("--predict-flow-angles: the jsbsim FDM has no small-angle flow model to propagate")
+    if args.scenario_file is None and args.scenario is None:
+        if args.fdm != "jsbsim":
+            raise UsageError("one of the arguments --scenario --scenario-file is required")
+        args.scenario = "T1-1"
     if args.scenario_file is not None:
         try:
             scenario = load_scenario_file(args.scenario_file, base)
@@ -312,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = MPCASettings(tracking_solver=args.solver) if args.allocator == "mpca" else None
         rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar,
-                       link=link, telemetry=telemetry, settings=settings)
+                       link=link, telemetry=telemetry, settings=settings, fdm=args.fdm)
     except KeyboardInterrupt:
         if bar is not None:
             bar.close()

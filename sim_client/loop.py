@@ -43,9 +43,10 @@ from sim_client.fdm import FlightDynamics, initial_trim, make_fdm
 from sim_client.scenarios import Scenario, scenario_vehicle
 
 __all__ = ["AllocatorLink", "StepObserver", "Metrics", "RunResult", "run", "scenario_vehicle", "compute_metrics",
-           "initial_trim", "UNSTABLE_RATE_RAD_S"]
+           "initial_trim", "UNSTABLE_RATE_RAD_S", "ACTUATOR_SUBSTEPS"]
 
 UNSTABLE_RATE_RAD_S = 3.0
+ACTUATOR_SUBSTEPS = 20   # truth-actuator substeps per control step (1 ms)
 
 
 class AllocatorLink(Protocol):
@@ -248,7 +249,7 @@ def _diverged(model: FlightDynamics) -> bool:
 def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None = None,
         vehicle: Vehicle | None = None, progress: Callable[[float, float], None] | None = None, *,
         ideal_actuators: bool = False, trim_initial: bool = True, predict_flow_angles: bool = False,
-        gains: Gains | None = None, actuator_substeps: int = 20, rk4_substeps: int = 2,
+        gains: Gains | None = None, actuator_substeps: int = ACTUATOR_SUBSTEPS, rk4_substeps: int = 2,
         observer: StepObserver | None = None, fdm: str | FlightDynamics = "analytic") -> RunResult:
     """Run one scenario in closed loop with ``allocator`` and return metrics and recorded arrays.
 

@@ -8,7 +8,7 @@ saturation flags (the loop's :class:`~sim_client.loop.RunResult` keeps the comma
 JSON layout of a run (:meth:`CaseReport.to_json`), rates in rad/s, MSE in (rad/s)², times in ms unless named
 ``_s``::
 
-    {"scenario": "T1-3", "allocator": "mpca", "duration_s": 50.0, "predict_flow_angles": false,
+    {"scenario": "T1-3", "allocator": "mpca", "fdm": "analytic", "duration_s": 50.0, "predict_flow_angles": false,
      "mse": ..., "max_err": ..., "roll_max": ..., "yaw_max": ..., "roll_mse": ..., "yaw_mse": ...,
      "unstable": false, "unstable_time_s": null,
      "compute_p50_ms": ..., "compute_p99_ms": ..., "call_p50_ms": ..., "call_p99_ms": ...,
@@ -38,7 +38,9 @@ import numpy as np
 from service.allocation.types import AllocationResult, Demand, Failure, Saturation, SolveStatus
 from service.allocator import Allocator
 from service.vehicle import Vehicle, load_vehicle
-from sim_client.loop import RunResult, run
+from sim_client.controller import TS
+from sim_client.fdm import make_fdm
+from sim_client.loop import ACTUATOR_SUBSTEPS, RunResult, run
 from sim_client.scenarios import Scenario, scenario_vehicle
 
 __all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
@@ -151,6 +153,8 @@ class CaseReport:
     surface_limits_rad: list[tuple[float, float]]
     solver: dict = field(default_factory=dict)
     saturation: dict = field(default_factory=dict)
+    fdm: str = "analytic"          # the truth vehicle's model (sim_client.fdm.FDM_NAMES)
+    fdm_start: str = ""            # how it started, in words (JSBSim: the trim), for the summary
 
     @property
     def wall_s(self) -> float:
@@ -163,7 +167,8 @@ class CaseReport:
     def to_json(self) -> dict:
         """The run's metrics object (layout in the module docstring)."""
         m = self.result.metrics
-        out = {"scenario": self.scenario.id, "allocator": self.allocator, "duration_s": self.duration_s,
+        out = {"scenario": self.scenario.id, "allocator": self.allocator, "fdm": self.fdm,
+               "duration_s": self.duration_s,
                "predict_flow_angles": self.predict_flow_angles,
                "mse": m.pitch_mse, "max_err": m.pitch_max_error, "roll_max": m.roll_max_error,
                "yaw_max": m.yaw_max_error, "roll_mse": m.roll_mse, "yaw_mse": m.yaw_mse,
@@ -183,7 +188,7 @@ class CaseReport:
 
 def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
              predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None,
-             link=None, telemetry=None, settings=None) -> CaseReport:
+             link=None, telemetry=None, settings=None, fdm: str = "analytic") -> CaseReport:
     """Run ``scenario`` in closed loop with the in-process allocator ``method`` (one of IN_PROCESS_ALLOCATORS),
     or with ``link`` (an allocator link built for the scenario's vehicle, e.g. over Zenoh) when given.
     ``telemetry``: a ``sim_client.telemetry.Telemetry`` (any ``loop.StepObserver``) fed as the run goes; the
@@ -192,6 +197,7 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
     ``duration_s`` None: the scenario's own duration. ``base_vehicle`` None: the default vehicle file.
     ``settings``: the in-process allocator's settings (its settings dataclass or a mapping, as ``Allocator`` takes
     them; e.g. ``MPCASettings(tracking_solver="lcp")``); None: the defaults.
+    ``fdm``: the truth vehicle's model, ``analytic`` or ``jsbsim`` (the vehicle file's ``[jsbsim]`` aircraft).
     """
     if link is None and method not in IN_PROCESS_ALLOCATORS:
         raise ValueError(f"unknown allocator {method!r}; expected one of {IN_PROCESS_ALLOCATORS}")
@@ -200,14 +206,19 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
     with native_stdout_to_stderr():
         link = RecordingLink(Allocator(vehicle, method, settings) if link is None else link)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
-    result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
-                 predict_flow_angles=predict_flow_angles, observer=telemetry)
+    model = make_fdm(fdm, vehicle, TS, ACTUATOR_SUBSTEPS)
+    try:
+        result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
+                     predict_flow_angles=predict_flow_angles, observer=telemetry, fdm=model)
+        start = getattr(model, "start_summary", lambda: "")()
+    finally:
+        model.close()
     names = [s.name for s in vehicle.surfaces]
     solver, saturation = link.summary(names)
     return CaseReport(scenario=scenario, allocator=method, duration_s=duration,
                       predict_flow_angles=predict_flow_angles, result=result, surface_names=names,
                       surface_limits_rad=[(s.min_rad, s.max_rad) for s in vehicle.surfaces],
-                      solver=solver, saturation=saturation)
+                      solver=solver, saturation=saturation, fdm=fdm, fdm_start=start)
 
 
 def load_base_vehicle(path: str | Path | None) -> Vehicle:
