@@ -24,15 +24,18 @@ Identification (``identify``, eq. 3), from JSBSim itself, every step: with integ
 channels switched off (so nothing but the algebraic model is evaluated), JSBSim's body angular acceleration
 (``accelerations/[pqr]dot-rad_sec2``, which includes ω × Jω and every moment JSBSim sums) is read
 
-* at the measured deflections δ_k twice (JSBSim's α̇ and β̇ come from the previous evaluation's accelerations;
-  the second base evaluation is the reference whose input the perturbed ones share): a_k;
+* with every allocated surface at zero (after one evaluation there, whose α̇ is the state's): a_0 = f_k, what the
+  vehicle does without its surfaces;
+* at the measured deflections δ_k four times: JSBSim's α̇ and β̇ come from the previous evaluation's
+  accelerations, and what a_0 left in them decays about 100× per evaluation; the fourth is the reference a_k;
 * with one surface moved by h = 1e-4 rad (away from a nearby limit), each followed by a base evaluation that
   restores the accelerations the next one reads: column i of the healthy G = (a_i − a_k) / h;
-* with every allocated surface at zero: a_0 = f_k, what the vehicle does without its surfaces;
 
 then g_true(δ_k) = a_k − a_0 and ε = g_true(δ_k) − G_true δ_k (G_true: LOSS columns scaled), as the paper's
-on-line identification would report them. The last evaluations are base ones, so the integration resumes from
-accelerations at (state_k, δ_k). 2m + 5 evaluations (~20-40 µs each).
+on-line identification would report them. The last two evaluations are base ones, so the integration resumes from
+accelerations at (state_k, δ_k) (within ~1e-7 rad/s²). 2m + 7 evaluations (~20-40 µs each).
+Without the restoring evaluations the α̇ that one perturbation leaves would move the next surface's column by
+up to 4 % (the T-38's weak rudder after its elevator, measured).
 
 f(ω, θ) (eq. 1, 4): f_k at the measured ω_k, and for another ω (the predictor's ω̂ over the horizon) the rigid
 body's own change, f(ω) = f_k + J⁻¹(ω_k × Jω_k − ω × Jω): JSBSim's rate-damping moments cannot be re-evaluated at
@@ -48,6 +51,7 @@ from __future__ import annotations
 import logging
 import math
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +74,7 @@ TRIM_UPPER = np.array([0.5, 1.0, 1.0])
 TRIM_TOLERANCE = np.array([1e-6, 1e-6, 1e-8])         # |udot|, |wdot| (ft/s²), |qdot| (rad/s²) at the trim
 RETRIM_ITERATIONS = 10           # Gauss-Newton steps of the angular re-trim after failures at t = 0 (2-3 needed)
 RETRIM_RESIDUAL_RAD_S2 = 1e-9    # ... stopped once every axis is below this
+SETTLE_AFTER_ZERO = 4            # base evaluations between a_0 and the reference a_k (leak 1e-11 rad/s² left)
 INERTIA_REFRESH_STEPS = 50      # J for f(ω) re-read once per simulated second (fuel burn moves it < 1e-4 per s)
 RATES = ("velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec")
 ACCELERATIONS = ("accelerations/pdot-rad_sec2", "accelerations/qdot-rad_sec2", "accelerations/rdot-rad_sec2")
@@ -293,19 +298,18 @@ class JSBSimFDM:
         fdm.suspend_integration()
         self._fcs_node.set_double_value(0.0)
         try:
-            self._set_surfaces(delta, scale)
+            self._set_surfaces(np.zeros(self.m))
             self._evaluate()
-            a_k = self._evaluate()              # the reference: its input is a base evaluation's output
+            a_0 = self._evaluate()
+            self._set_surfaces(delta, scale)
+            for _ in range(SETTLE_AFTER_ZERO):  # the α̇, β̇ that a_0 left decay 100x per evaluation
+                a_k = self._evaluate()          # the last one is the reference
             perturbed = []
             for node, value, value_moved in zip(nodes, values, moved):
                 node.set_double_value(value_moved)
                 perturbed.append(self._evaluate())
                 node.set_double_value(value)
                 self._evaluate()                # restores what the next evaluation reads
-            self._set_surfaces(np.zeros(self.m))
-            a_0 = self._evaluate()              # last: its large change leaks into what follows it
-            self._set_surfaces(delta, scale)
-            self._evaluate()
             self._evaluate()                    # the integration resumes from these accelerations
         finally:
             self._fcs_node.set_double_value(1.0)
@@ -320,7 +324,7 @@ class JSBSimFDM:
         """f at the measured ω_k, and what f(ω) needs for another ω: J, J⁻¹ and ω_k × Jω_k."""
         self._f_k = f_k
         if self._identified % INERTIA_REFRESH_STEPS == 0:
-            self._jacobian = np.asarray(self.exec.get_mass_balance().get_J(), dtype=float)
+            self._jacobian = inertia(self.exec)
             self._jacobian_inv = np.linalg.inv(self._jacobian)
         self._identified += 1
         self._gyro_k = _gyro(self.measure()[0], self._jacobian)
@@ -336,6 +340,13 @@ class JSBSimFDM:
 
     def close(self) -> None:
         self.exec = self._surface_nodes = self._accel_nodes = self._state_nodes = self._fcs_node = None
+
+
+def inertia(fdm) -> np.ndarray:
+    """JSBSim's inertia matrix J (slug ft²) as a plain array (its binding returns a deprecated np.matrix)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
+        return np.array(fdm.get_mass_balance().get_J(), dtype=float)
 
 
 def _gyro(omega: np.ndarray, jacobian: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 from service.vehicle import VehicleFileError, load_vehicle  # noqa: E402
 from sim_client.controller import TS  # noqa: E402
-from sim_client.jsbsim_fdm import FT, PSF, JSBSimFDM  # noqa: E402
+from sim_client.jsbsim_fdm import FT, PSF, JSBSimFDM, inertia  # noqa: E402
 
 PROG = "jsbsim_derive"
 LB = 0.45359237                  # kg per lb
@@ -66,7 +66,7 @@ def derive(vehicle) -> dict[str, dict[str, float]]:
         delta = fdm.initial_deflection()
         ident = fdm.identify(delta, np.ones(vehicle.m))
         ex, trim = fdm.exec, fdm.trim_state
-        jac = np.asarray(ex.get_mass_balance().get_J()) * SLUG_FT2
+        jac = inertia(ex) * SLUG_FT2
         area, span, chord = ex["metrics/Sw-sqft"] * FT ** 2, ex["metrics/bw-ft"] * FT, ex["metrics/cbarw-ft"] * FT
         qbar, speed = ex["aero/qbar-psf"] * PSF, ex["velocities/vt-fps"] * FT
         qs, bv, cv = qbar * area, span / (2 * speed), chord / (2 * speed)
