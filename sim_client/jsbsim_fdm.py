@@ -65,7 +65,8 @@ log = logging.getLogger("mpca.sim.jsbsim")
 FT = 0.3048                      # m per ft
 PSF = 47.88025898033584          # Pa per lbf/ft²
 PERTURBATION_RAD = 1e-4          # finite-difference step of the identification: well inside one table interval
-TRIM_ITERATIONS = 30             # Newton-Broyden steps of the trim (9-12 from the guess below)
+TRIM_ITERATIONS = 40             # Newton-Broyden steps of the trim (8-15 from the guess below)
+TRIM_HALVINGS = 12               # backtracking: a step is halved until the residual shrinks
 INITIAL_ALPHA_RAD = 0.05         # trim guess: a few degrees of α, half throttle, surfaces at preferred
 INITIAL_THROTTLE = 0.5
 TRIM_STEPS = np.array([1e-5, 1e-5, 1e-5])            # finite-difference steps: α (rad), throttle, c (rad)
@@ -185,30 +186,51 @@ class JSBSimFDM:
         x = np.array([INITIAL_ALPHA_RAD, INITIAL_THROTTLE, 0.0])
         self.exec.set_trim_status(True)     # kinematic FCS components go straight to their command
         try:
-            jac, last, step, before = None, math.inf, None, None
-            for _ in range(TRIM_ITERATIONS):     # Newton with Broyden updates of a finite-difference Jacobian
-                resid = self._trim_residual(x, direction)
-                size = np.max(np.abs(resid) / TRIM_TOLERANCE)
-                if size < 1.0:
-                    break                        # the model is left at this trim point
-                if jac is None or size > last:
-                    jac = np.column_stack([(self._trim_residual(x + d, direction) - resid) / d[d != 0]
-                                           for d in np.diag(TRIM_STEPS)])
-                else:
-                    jac += np.outer(resid - before - jac @ step, step) / (step @ step)
-                last, before = size, resid
-                new = np.clip(x - np.linalg.solve(jac, resid), TRIM_LOWER, TRIM_UPPER)
-                step, x = new - x, new
-            else:
-                raise JSBSimError(f"{cfg.model} does not trim at {cfg.altitude_m:g} m, {cfg.airspeed_m_s:g} m/s "
-                                  f"true airspeed: residual [udot, wdot, qdot] = {resid} at α = "
-                                  f"{math.degrees(x[0]):.3g} deg, throttle {x[1]:.3g}")
+            x, resid = self._newton(x, direction)
         finally:
             self.exec.set_trim_status(False)
+        if np.any(np.abs(resid) >= TRIM_TOLERANCE):
+            raise JSBSimError(f"{cfg.model} does not trim at {cfg.altitude_m:g} m, {cfg.airspeed_m_s:g} m/s true "
+                              f"airspeed: residual [udot, wdot (ft/s²), qdot (rad/s²)] = {resid} at α = "
+                              f"{math.degrees(x[0]):.3g} deg, throttle {x[1]:.3g}, surfaces "
+                              f"{np.degrees(self._trim_deflection(x[2], direction)).round(2)} deg")
         ex = self.exec
         self.trim_state = {"alpha_rad": float(x[0]), "throttle": float(x[1]), "mach": ex["velocities/mach"],
                            "qbar_pa": ex["aero/qbar-psf"] * PSF}
         return self._trim_deflection(x[2], direction)
+
+    def _newton(self, x: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Newton on [α, throttle, c] with a finite-difference Jacobian kept by Broyden updates and a backtracking
+        line search inside the bounds; returns the last point and its residual (the model is left there)."""
+        resid = self._trim_residual(x, direction)
+        jac = self._trim_jacobian(x, resid, direction)
+        for _ in range(TRIM_ITERATIONS):
+            size = np.max(np.abs(resid) / TRIM_TOLERANCE)
+            if size < 1.0:
+                break
+            full = -np.linalg.lstsq(jac, resid, rcond=None)[0]
+            for halving in range(TRIM_HALVINGS):
+                new = np.clip(x + full * 0.5 ** halving, TRIM_LOWER, TRIM_UPPER)
+                new_resid = self._trim_residual(new, direction)
+                if np.max(np.abs(new_resid) / TRIM_TOLERANCE) < size:
+                    break
+            step, x, before, resid = new - x, new, resid, new_resid
+            if halving or not step.any():
+                jac = self._trim_jacobian(x, resid, direction)   # the secant was not good enough: a fresh one
+            else:
+                jac += np.outer(resid - before - jac @ step, step) / (step @ step)
+        self._trim_residual(x, direction)
+        return x, resid
+
+    def _trim_jacobian(self, x: np.ndarray, resid: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """d[udot, wdot, qdot]/d[α, throttle, c] by one-sided differences pointing inside the bounds."""
+        columns = []
+        for i, h in enumerate(TRIM_STEPS):
+            h = h if x[i] + h <= TRIM_UPPER[i] else -h
+            moved = x.copy()
+            moved[i] += h
+            columns.append((self._trim_residual(moved, direction) - resid) / h)
+        return np.column_stack(columns)
 
     def start_summary(self) -> str:
         """The trim in words (after ``initial_deflection``), for the run's summary."""

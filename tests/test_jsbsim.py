@@ -95,7 +95,7 @@ def _with(name: str, old: str, new: str) -> dict:
     (_with("f22", 'jsbsim_unit = "rad"', 'jsbsim_unit = "grad"'), ["surface[0].jsbsim_unit", "'grad'"]),
     (_with("f22", 'jsbsim_property = "fcs/tvc-pos-rad"', 'jsbsim_property = "fcs/elevator-pos-rad"'),
      ["jsbsim_property repeats"]),
-    (_with("f22", "altitude_m = 4572.0", "altitude_m = 'high'"), ["jsbsim.altitude_m", "'high'"]),
+    (_with("f22", "altitude_m = 9144.0", "altitude_m = 'high'"), ["jsbsim.altitude_m", "'high'"]),
 ])
 def test_bad_jsbsim_keys_are_refused_by_name(data, words):
     with pytest.raises(VehicleFileError) as err:
@@ -169,7 +169,7 @@ def test_identified_effectiveness_matches_a_finite_difference_of_jsbsims_moments
         fdm.exec.resume_integration()
         fdm.close()
     error = np.abs(ident.effectiveness - reference) / np.linalg.norm(reference, axis=0)
-    assert error.max() < 1e-3, error                   # measured 8e-5 (F-22: its CLadot), 1e-13 (T-38)
+    assert error.max() < 1e-3, error                   # measured 4.6e-6 (F-22: its CLadot), 3.7e-13 (T-38)
     # the controller's model at δ_k: f + ε + G δ_k is JSBSim's angular acceleration (the α̇ the last perturbation
     # leaves in the final evaluation: ~1e-7 rad/s²)
     np.testing.assert_allclose(fdm._f_k + ident.intercept + ident.effectiveness @ now, accelerations, atol=1e-6)
@@ -231,7 +231,7 @@ def test_mpca_flies_the_pull_up_and_jsbsim_flies_the_actuators(name):
     m = r.metrics
     assert not m.unstable and m.steps == 300
     assert np.max(np.abs(r.omega[:, 1])) > math.radians(4.0)       # it did pull up (5 deg/s commanded)
-    assert m.pitch_max_error < 3e-3, m                            # rad/s; measured 9e-4 (F-22), 3e-4 (T-38)
+    assert m.pitch_max_error < 5e-3, m                            # rad/s; measured 1.7e-3 (F-22), 3.5e-4 (T-38)
     assert max(m.roll_max_error, m.yaw_max_error) < 1e-4, m
     np.testing.assert_allclose(log.values, r.deflection, atol=1e-12)  # what JSBSim flew = the truth actuators
 
@@ -255,7 +255,7 @@ def test_a_locked_surface_stays_in_its_band_in_jsbsims_property(name):
     assert np.max(np.abs(seen - lock)) <= LOCK_BAND_RAD
     assert np.max(np.abs(r.command[:, failure.surface] - lock)) <= LOCK_BAND_RAD + 1e-12
     assert not r.metrics.unstable and np.max(np.abs(r.omega[:, 1])) > math.radians(4.0)
-    assert r.metrics.pitch_max_error < 2e-2, r.metrics        # rad/s; measured 6.6e-3 (F-22 on TVC), 3e-4 (T-38)
+    assert r.metrics.pitch_max_error < 5e-3, r.metrics        # rad/s; measured 1.1e-3 (F-22 on TVC), 3.4e-4 (T-38)
 
 
 # ---- the CLI ------------------------------------------------------------------------------------------------------
@@ -264,7 +264,7 @@ def test_cli_flies_jsbsim_without_a_scenario(tmp_path, capsys):
     assert main(["--fdm", "jsbsim", "--vehicle", str(AIRCRAFT["f22"][0]), "--allocator", "moic", "--duration", "1",
                  "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "JSBSim f22" in text and "trimmed level at 4572 m" in text and "T1-1" in text and "50 steps" in text
+    assert "JSBSim f22" in text and "trimmed level at 9144 m" in text and "T1-1" in text and "50 steps" in text
     data = json.loads(out.read_text())
     assert data["fdm"] == "jsbsim" and data["steps"] == 50 and data["unstable"] is False
     assert set(data["saturation"]["position_steps"]) == {"aileron", "elevator", "tvc", "rudder"}

@@ -47,7 +47,7 @@ def test_f22_over_zenoh_in_lockstep_gives_the_in_process_numbers(allocator_proce
     np.testing.assert_array_equal(over_zenoh.omega, wire.omega)
     assert np.max(np.abs(over_zenoh.omega[:, 1])) > np.radians(1.0)
     # float32 on the wire against float64 in-process: the QPs see inputs rounded to float32 and answer within
-    # their tolerance (measured: commands 5.7e-6 rad apart, pitch MSE and max error 1.7e-5 and 1.1e-5 apart)
+    # their tolerance (measured: commands 1.4e-6 rad apart, pitch MSE and max error 5.1e-5 and 2.0e-5 apart)
     command_gap = np.max(np.abs(over_zenoh.command - float64.command))
     assert command_gap < 1e-4, command_gap
     for name in ("pitch_mse", "pitch_max_error"):
