@@ -24,16 +24,15 @@ Identification (``identify``, eq. 3), from JSBSim itself, every step: with integ
 channels switched off (so nothing but the algebraic model is evaluated), JSBSim's body angular acceleration
 (``accelerations/[pqr]dot-rad_sec2``, which includes ω × Jω and every moment JSBSim sums) is read
 
-* with every allocated surface at zero (after one evaluation there, whose α̇ is the state's): a_0 = f_k, what the
-  vehicle does without its surfaces;
-* at the measured deflections δ_k four times: JSBSim's α̇ and β̇ come from the previous evaluation's
-  accelerations, and what a_0 left in them decays about 100× per evaluation; the fourth is the reference a_k;
+* with every allocated surface at zero: a_0 = f_k, what the vehicle does without its surfaces;
+* at the measured deflections δ_k three times: JSBSim's α̇ and β̇ come from the previous evaluation's
+  accelerations, and what a_0 left in them decays about 100× per evaluation; the third is the reference a_k;
 * with one surface moved by h = 1e-4 rad (away from a nearby limit), each followed by a base evaluation that
   restores the accelerations the next one reads: column i of the healthy G = (a_i − a_k) / h;
 
 then g_true(δ_k) = a_k − a_0 and ε = g_true(δ_k) − G_true δ_k (G_true: LOSS columns scaled), as the paper's
 on-line identification would report them. The last two evaluations are base ones, so the integration resumes from
-accelerations at (state_k, δ_k) (within ~1e-7 rad/s²). 2m + 7 evaluations (~20-40 µs each).
+accelerations at (state_k, δ_k) (within ~1e-7 rad/s²). 2m + 5 evaluations (~20-40 µs each).
 Without the restoring evaluations the α̇ that one perturbation leaves would move the next surface's column by
 up to 4 % (the T-38's weak rudder after its elevator, measured).
 
@@ -75,7 +74,7 @@ TRIM_UPPER = np.array([0.5, 1.0, 1.0])
 TRIM_TOLERANCE = np.array([1e-6, 1e-6, 1e-8])         # |udot|, |wdot| (ft/s²), |qdot| (rad/s²) at the trim
 RETRIM_ITERATIONS = 10           # Gauss-Newton steps of the angular re-trim after failures at t = 0 (2-3 needed)
 RETRIM_RESIDUAL_RAD_S2 = 1e-9    # ... stopped once every axis is below this
-SETTLE_AFTER_ZERO = 4            # base evaluations between a_0 and the reference a_k (leak 1e-11 rad/s² left)
+SETTLE_AFTER_ZERO = 3            # base evaluations from a_0 to the reference a_k (its leak: 1e-9 rad/s² left)
 INERTIA_REFRESH_STEPS = 50      # J for f(ω) re-read once per simulated second (fuel burn moves it < 1e-4 per s)
 RATES = ("velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec")
 ACCELERATIONS = ("accelerations/pdot-rad_sec2", "accelerations/qdot-rad_sec2", "accelerations/rdot-rad_sec2")
@@ -321,8 +320,7 @@ class JSBSimFDM:
         self._fcs_node.set_double_value(0.0)
         try:
             self._set_surfaces(np.zeros(self.m))
-            self._evaluate()
-            a_0 = self._evaluate()
+            a_0 = self._evaluate()              # its α̇ is the state's (the previous step's last evaluations)
             self._set_surfaces(delta, scale)
             for _ in range(SETTLE_AFTER_ZERO):  # the α̇, β̇ that a_0 left decay 100x per evaluation
                 a_k = self._evaluate()          # the last one is the reference
@@ -372,8 +370,11 @@ def inertia(fdm) -> np.ndarray:
 
 
 def _gyro(omega: np.ndarray, jacobian: np.ndarray) -> np.ndarray:
-    """ω × Jω for ω of shape (..., 3) (np.cross is slow on tiny arrays)."""
+    """ω × Jω for ω of shape (..., 3) (np.cross and np.stack are slow on tiny arrays)."""
     h = omega @ jacobian.T
+    out = np.empty_like(h)
     p, q, r = omega[..., 0], omega[..., 1], omega[..., 2]
-    return np.stack([q * h[..., 2] - r * h[..., 1], r * h[..., 0] - p * h[..., 2], p * h[..., 1] - q * h[..., 0]],
-                    axis=-1)
+    out[..., 0] = q * h[..., 2] - r * h[..., 1]
+    out[..., 1] = r * h[..., 0] - p * h[..., 2]
+    out[..., 2] = p * h[..., 1] - q * h[..., 0]
+    return out

@@ -169,7 +169,7 @@ def test_identified_effectiveness_matches_a_finite_difference_of_jsbsims_moments
         fdm.exec.resume_integration()
         fdm.close()
     error = np.abs(ident.effectiveness - reference) / np.linalg.norm(reference, axis=0)
-    assert error.max() < 1e-3, error                   # measured 4.6e-6 (F-22: its CLadot), 3.7e-13 (T-38)
+    assert error.max() < 1e-3, error                   # measured 4.3e-6 (F-22: its CLadot), 4.7e-13 (T-38)
     # the controller's model at δ_k: f + ε + G δ_k is JSBSim's angular acceleration (the α̇ the last perturbation
     # leaves in the final evaluation: ~1e-7 rad/s²)
     np.testing.assert_allclose(fdm._f_k + ident.intercept + ident.effectiveness @ now, accelerations, atol=1e-6)
