@@ -279,3 +279,37 @@ def test_cli_jsbsim_usage_errors_are_one_line(capsys, argv, words):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and all(w in err[0] for w in words)
+
+
+# ---- the tools ----------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", sorted(AIRCRAFT))
+def test_the_vehicle_files_linear_values_are_jsbsims_at_the_trim(name):
+    """The numbers marked tools/jsbsim_derive.py in the vehicle files are what the tool identifies now."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("jsbsim_derive", ROOT / "tools" / "jsbsim_derive.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    v = vehicle(name)
+    derived = tool.derive(v)
+    for s in v.surfaces:
+        got = derived[f"surface {s.name}"]
+        for key in ("cl_per_rad", "cm_per_rad", "cn_per_rad"):
+            assert getattr(s, key) == pytest.approx(got[key], rel=5e-3, abs=1e-5), (s.name, key)
+    assert math.degrees(v.alpha_rad) == pytest.approx(derived["flight_condition"]["alpha_deg"], abs=5e-3)
+    assert v.dynamic_pressure_pa == pytest.approx(derived["flight_condition"]["dynamic_pressure_pa"], rel=1e-5)
+    assert v.inertia_kg_m2[1, 1] == pytest.approx(derived["mass"]["iyy_kg_m2"], rel=1e-5)
+
+
+def test_the_table_tool_writes_its_table_json_and_plot(tmp_path):
+    import subprocess
+    import sys
+    md, js, png = tmp_path / "t.md", tmp_path / "t.json", tmp_path / "t.png"
+    proc = subprocess.run([sys.executable, str(ROOT / "tools" / "jsbsim_table.py"), "--aircraft", "t38",
+                           "--duration", "0.4", "--jobs", "1", "--md", str(md), "--json", str(js), "--plot", str(png)],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    cases = json.loads(js.read_text())["cases"]
+    assert len(cases) == 4 and {(c["actuators"], c["failure"]) for c in cases} == {
+        ("slow", True), ("fast", True), ("slow", False), ("fast", False)}
+    assert all(c[m]["steps"] == 20 and c[m]["fdm"] == "jsbsim" for c in cases for m in ("mpca", "moic", "wls"))
+    assert md.read_text().count("| T38 |") == 4 and png.stat().st_size > 10_000
