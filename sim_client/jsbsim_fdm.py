@@ -11,12 +11,12 @@ Units: JSBSim works in ft, lbf, slug; what leaves this module is SI and radians.
 Trim (``initial_deflection``): steady level flight at ``altitude_m`` and true ``airspeed_m_s``, wings level, gear
 up, engines running. Unknowns α, throttle and c, the surfaces at δ_p + c·v with v the pitch row of the vehicle
 file's linear effectiveness (the minimum-norm pitch direction; lateral surfaces stay at their preferred
-deflections); residuals udot, wdot, qdot; Newton with a finite-difference Jacobian and Broyden updates. Each point
-is placed through JSBSim's initial conditions (``run_ic``) with the engines re-initialised at the throttle
-(InitRunning: steady spools), and evaluated with integration suspended until the FCS filters that remain (the
-F-22's leading-edge flap) have settled. JSBSim's own FGTrim is not used: it trims qdot through the pilot's pitch-trim
-command, which the bypassed FCS no longer connects, and it fails on the unmodified f22 at this condition too
-("Trim Failed", its 1 s throttle lag never settling within its iterations). After failures at t = 0, ``trim``
+deflections); residuals udot, wdot, qdot; Newton with a finite-difference Jacobian, Broyden updates and a
+backtracking line search. Each point is placed through JSBSim's initial conditions (``run_ic``) with the engines
+re-initialised at the throttle (InitRunning: steady spools), and evaluated with integration suspended until the FCS
+filters that remain (e.g. the F-22's leading-edge flap, subsonic) have settled. JSBSim's own FGTrim is not used: it
+trims qdot through the pilot's pitch-trim command, which the bypassed FCS no longer connects, and on the unmodified
+f22 it fails ("Trim Failed") at Mach 0.6, 15000 ft and at Mach 1.2, 30000 ft alike. After failures at t = 0, ``trim``
 re-zeroes the three angular accelerations with the healthy surfaces (Gauss-Newton, minimum-norm steps on the
 identified G, as ``sim_client.fdm.initial_trim`` does on the analytic vehicle).
 
