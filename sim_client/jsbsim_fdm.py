@@ -150,6 +150,7 @@ class JSBSimFDM:
         # f(ω) before the first identification: nothing known yet (JSBSim's mass balance runs at the first run)
         self._f_k, self._gyro_k, self._jacobian, self._jacobian_inv = np.zeros(3), np.zeros(3), np.eye(3), np.eye(3)
         self._identified = 0
+        self.trim_state: dict | None = None   # α, throttle, Mach, q̄ of the trim (after initial_deflection)
 
     # ---- set-up ----------------------------------------------------------------------------------------------
     def _load(self, model: str, dt: float):
@@ -233,7 +234,7 @@ class JSBSimFDM:
 
     def start_summary(self) -> str:
         """The trim in words (after ``initial_deflection``), for the run's summary."""
-        cfg, t = self.vehicle.jsbsim, getattr(self, "trim_state", None)
+        cfg, t = self.vehicle.jsbsim, self.trim_state
         if t is None:
             return f"JSBSim {cfg.model} (not trimmed yet)"
         return (f"JSBSim {cfg.model}, FCS bypassed; trimmed level at {cfg.altitude_m:g} m, {cfg.airspeed_m_s:g} m/s "
