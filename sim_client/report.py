@@ -8,7 +8,7 @@ saturation flags (the loop's :class:`~mpca.sim_client.loop.RunResult` keeps the 
 JSON layout of a run (:meth:`CaseReport.to_json`), rates in rad/s, MSE in (rad/s)², times in ms unless named
 ``_s``::
 
-    {"scenario": "T1-3", "allocator": "mpca", "duration_s": 50.0, "predict_flow_angles": false,
+    {"scenario": "T1-3", "allocator": "mpca", "fdm": "analytic", "duration_s": 50.0, "predict_flow_angles": false,
      "mse": ..., "max_err": ..., "roll_max": ..., "yaw_max": ..., "roll_mse": ..., "yaw_mse": ...,
      "unstable": false, "unstable_time_s": null,
      "compute_p50_ms": ..., "compute_p99_ms": ..., "call_p50_ms": ..., "call_p99_ms": ...,
@@ -42,11 +42,12 @@ from typing import Callable
 
 import numpy as np
 
-from mpca.schemas.contract import AllocationResult, Demand, Failure, Saturation, SolveStatus
+from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Demand, Failure, Saturation, SolveStatus
 from mpca.service.allocator import METHOD_LABELS, Allocator
 from mpca.schemas.vehicle import Vehicle, load_vehicle
 from mpca.sim_client.chatter import chatter_metrics
-from mpca.sim_client.loop import RunResult, run
+from mpca.sim_client.fdm import make_fdm
+from mpca.sim_client.loop import ACTUATOR_SUBSTEPS, RunResult, run
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 from mpca.sim_client.transport_link import LINK_HOLDS
 
@@ -165,6 +166,8 @@ class CaseReport:
     surface_limits_rad: list[tuple[float, float]]
     solver: dict = field(default_factory=dict)
     saturation: dict = field(default_factory=dict)
+    fdm: str = "analytic"          # the truth vehicle's model (mpca.sim_client.fdm.FDM_NAMES)
+    fdm_start: str = ""            # how it started, in words (JSBSim: the trim), for the summary
 
     @property
     def wall_s(self) -> float:
@@ -177,7 +180,8 @@ class CaseReport:
     def to_json(self) -> dict:
         """The run's metrics object (layout in the module docstring)."""
         m = self.result.metrics
-        out = {"scenario": self.scenario.id, "allocator": self.allocator, "duration_s": self.duration_s,
+        out = {"scenario": self.scenario.id, "allocator": self.allocator, "fdm": self.fdm,
+               "duration_s": self.duration_s,
                "predict_flow_angles": self.predict_flow_angles,
                "mse": m.pitch_mse, "max_err": m.pitch_max_error, "roll_max": m.roll_max_error,
                "yaw_max": m.yaw_max_error, "roll_mse": m.roll_mse, "yaw_mse": m.yaw_mse,
@@ -205,7 +209,7 @@ class CaseReport:
 
 def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
              predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None,
-             link=None, telemetry=None, settings=None) -> CaseReport:
+             link=None, telemetry=None, settings=None, fdm: str = "analytic") -> CaseReport:
     """Run one case in closed loop and report it (what ``mpca-sim`` and ``tools/reproduce_tables.py`` run).
 
     Parameters
@@ -222,6 +226,7 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
         caller opens and closes it.
     settings : the in-process allocator's settings (dataclass or mapping, as ``Allocator`` takes them, e.g.
         ``MPCASettings(tracking_solver="lcp")``); None: the defaults.
+    fdm : the truth vehicle's model, ``analytic`` or ``jsbsim`` (the vehicle file's ``[jsbsim]`` aircraft).
 
     Returns
     -------
@@ -236,14 +241,19 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
     with native_stdout_to_stderr():
         link = RecordingLink(Allocator(vehicle, method, settings) if link is None else link)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
-    result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
-                 predict_flow_angles=predict_flow_angles, observer=telemetry)
+    model = make_fdm(fdm, vehicle, SAMPLE_PERIOD_S, ACTUATOR_SUBSTEPS)
+    try:
+        result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
+                     predict_flow_angles=predict_flow_angles, observer=telemetry, fdm=model)
+        start = getattr(model, "start_summary", lambda: "")()
+    finally:
+        model.close()
     names = [s.name for s in vehicle.surfaces]
     solver, saturation = link.summary(names)
     return CaseReport(scenario=scenario, allocator=method, duration_s=duration,
                       predict_flow_angles=predict_flow_angles, result=result, surface_names=names,
                       surface_limits_rad=[(s.min_rad, s.max_rad) for s in vehicle.surfaces],
-                      solver=solver, saturation=saturation)
+                      solver=solver, saturation=saturation, fdm=fdm, fdm_start=start)
 
 
 def load_base_vehicle(path: str | Path | None) -> Vehicle:
