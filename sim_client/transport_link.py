@@ -84,8 +84,8 @@ class TransportLink:
 
     # -- what the transport calls from its receiving thread --------------------------------------------
     def deliver_commands(self, report: "wire.CommandsReport") -> None:
-        if report.run_id != self.run_id:
-            return
+        if report.run_id != self.run_id or report.status_flags & wire.StatusFlags.STALE:
+            return   # another run's, or the allocator's STALE hold (it echoes the last answered sequence): no answer
         with self._reply:
             self._latest = (report, time.perf_counter())
             self._reply.notify_all()
