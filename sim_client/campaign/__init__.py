@@ -1,0 +1,1 @@
+"""Dispersion campaigns: thousands of closed-loop cases on Ray, results in DuckDB, robustness maps."""
