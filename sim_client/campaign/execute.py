@@ -1,0 +1,109 @@
+"""Execution on Ray: the thin shell that sends (case, allocator) jobs to Ray workers and hands back their rows.
+
+A local Ray (``ray.init(address="local")``: always a new instance, never one another user started) is bound to
+127.0.0.1 with no dashboard, usage statistics off and ``workers`` CPUs (default: all cores); with an address
+(``ray://host:10001`` or ``host:6379``) the campaign joins that cluster instead, and ``workers`` caps the tasks in
+flight (default: the cluster's CPUs). Every node must have this package installed, the same version (each row
+records the version its worker ran).
+
+One task flies one case with one allocator in-process (:func:`~.flight.result_row`, ``num_cpus=1``). The vehicle
+is put in the object store once. A case that raises comes back as a failed row from the task itself; a task that
+dies (a worker crash, a lost node: Ray retries it once) becomes a failed row here. The driver keeps a window of
+twice the concurrency in flight, so a stop cancels little. Ctrl-C (or SIGTERM) cancels what is in flight and
+returns; the caller has stored every row already handed back.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import threading
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+from mpca.schemas.vehicle import Vehicle
+
+from .cases import Case
+from .flight import failed_row, result_row
+
+__all__ = ["Job", "start_ray", "stop_ray", "run_jobs", "LOCALHOST"]
+
+LOCALHOST = "127.0.0.1"
+WAIT_S = 0.5              # ray.wait timeout: how long a Ctrl-C may wait to be seen
+WINDOW_PER_WORKER = 2     # tasks in flight per worker: one running, one ready to start
+
+
+@dataclass(frozen=True)
+class Job:
+    """One run: a case flown by one allocator."""
+
+    case: Case
+    allocator: str
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return self.case.case_id, self.allocator
+
+
+def _ray():
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")   # before Ray is imported: no usage reports
+    import ray
+    return ray
+
+
+def start_ray(address: str | None = None, workers: int | None = None) -> int:
+    """Start a local Ray (``address`` None) or join a cluster; return how many tasks to keep running at once."""
+    ray = _ray()
+    common = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
+    if address is None:
+        cpus = workers or os.cpu_count() or 1
+        ray.init(address="local", num_cpus=cpus, _node_ip_address=LOCALHOST, **common)
+        return cpus
+    ray.init(address=address, **common)
+    total = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    return min(workers, total) if workers else total
+
+
+def stop_ray() -> None:
+    ray = _ray()
+    if ray.is_initialized():
+        ray.shutdown()
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Callable[[dict], None],
+             concurrency: int) -> bool:
+    """Fly ``jobs`` on the Ray this process has started or joined; call ``on_row`` with each row as it arrives.
+
+    Returns True when every job has run, False when stopped by Ctrl-C or SIGTERM (in-flight tasks cancelled).
+    """
+    ray = _ray()
+    remote = ray.remote(num_cpus=1, max_retries=1)(result_row)
+    vehicle_ref = ray.put(vehicle)
+    queue, pending = iter(jobs), {}
+    main = threading.current_thread() is threading.main_thread()   # signal handlers live in the main thread
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
+    try:
+        while True:
+            while len(pending) < WINDOW_PER_WORKER * concurrency and (job := next(queue, None)) is not None:
+                pending[remote.remote(job.case, job.allocator, vehicle_ref, campaign)] = job
+            if not pending:
+                return True
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=WAIT_S)
+            for ref in ready:
+                job = pending.pop(ref)
+                try:
+                    row = ray.get(ref)
+                except Exception as err:  # noqa: BLE001  (the task died: a result of the campaign)
+                    row = failed_row(job.case, job.allocator, campaign, vehicle.m, f"{type(err).__name__}: {err}")
+                on_row(row)
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        return False
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)

@@ -1,0 +1,120 @@
+"""What a campaign found, from its database: per-allocator statistics, the worst cases, failures by kind.
+
+The queries read the temporary view ``plan_runs`` (the rows of the campaign as planned now,
+:meth:`~.store.ResultStore.set_plan`); the formatting functions are pure. MSE percentiles are over the bounded
+runs (status ok, not unstable); an unstable run ranks worse than any bounded one, the earlier the worse.
+"""
+from __future__ import annotations
+
+import math
+
+from .progress import clock_text
+from .store import ResultStore
+
+__all__ = ["allocator_stats", "worst_runs", "failure_table", "pair_stats", "describe_case", "format_summary"]
+
+WORST_SHOWN = 5
+
+_BOUNDED = "status = 'ok' AND NOT unstable"
+
+
+def allocator_stats(store: ResultStore, allocators: list[str]) -> list[dict]:
+    """Per allocator: runs, failed, unstable, pitch-MSE percentiles (bounded runs), compute p99 median and max."""
+    rows = store.query(f"""
+        SELECT allocator, count(*) AS runs, count(*) FILTER (WHERE status = 'failed') AS failed,
+               count(*) FILTER (WHERE unstable) AS unstable,
+               quantile_cont(pitch_mse, 0.5) FILTER (WHERE {_BOUNDED}) AS mse_p50,
+               quantile_cont(pitch_mse, 0.9) FILTER (WHERE {_BOUNDED}) AS mse_p90,
+               quantile_cont(pitch_mse, 0.99) FILTER (WHERE {_BOUNDED}) AS mse_p99,
+               max(pitch_mse) FILTER (WHERE {_BOUNDED}) AS mse_max,
+               median(compute_p99_ms) AS compute_p99_median_ms, max(compute_p99_ms) AS compute_p99_max_ms,
+               sum(wall_s) AS cpu_s
+        FROM plan_runs GROUP BY allocator""")
+    order = {a: i for i, a in enumerate(allocators)}
+    return sorted(rows, key=lambda r: order.get(r["allocator"], len(order)))
+
+
+def worst_runs(store: ResultStore, allocator: str, n: int = WORST_SHOWN) -> list[dict]:
+    """The n worst runs of an allocator: unstable first (earliest first), then by pitch MSE; failed runs last."""
+    return store.query("""
+        SELECT * FROM plan_runs WHERE allocator = ?
+        ORDER BY status = 'failed', unstable DESC, unstable_time_s ASC NULLS LAST, pitch_mse DESC NULLS LAST
+        LIMIT ?""", [allocator, n])
+
+
+def failure_table(store: ResultStore) -> list[dict]:
+    """Per allocator, failed surface and kind: runs, unstable, failed, median pitch MSE of the bounded ones."""
+    return store.query(f"""
+        SELECT allocator, failure_surface, coalesce(failure_kind, '-') AS failure_kind, count(*) AS runs,
+               count(*) FILTER (WHERE unstable) AS unstable, count(*) FILTER (WHERE status = 'failed') AS failed,
+               median(pitch_mse) FILTER (WHERE {_BOUNDED}) AS mse_median
+        FROM plan_runs GROUP BY ALL ORDER BY failure_surface, failure_kind, allocator""")
+
+
+def pair_stats(store: ResultStore, reference: str, other: str) -> dict:
+    """Case by case, ``other`` against ``reference``: cases flown by both, where the reference is better (lower
+    pitch MSE, or bounded where the other is unstable), the median MSE ratio other/reference (both bounded)."""
+    return store.query(f"""
+        WITH a AS (SELECT * FROM plan_runs WHERE allocator = ? AND status = 'ok'),
+             b AS (SELECT * FROM plan_runs WHERE allocator = ? AND status = 'ok')
+        SELECT count(*) AS cases,
+               count(*) FILTER (WHERE (NOT a.unstable AND b.unstable)
+                                   OR (a.unstable = b.unstable AND a.pitch_mse < b.pitch_mse)) AS reference_better,
+               count(*) FILTER (WHERE a.unstable AND NOT b.unstable) AS only_reference_unstable,
+               count(*) FILTER (WHERE b.unstable AND NOT a.unstable) AS only_other_unstable,
+               median(b.pitch_mse / a.pitch_mse) FILTER (WHERE NOT a.unstable AND NOT b.unstable) AS median_ratio
+        FROM a JOIN b USING (case_id)""", [reference, other])[0]
+
+
+def describe_case(row: dict) -> str:
+    """A case's parameters in one line: actuators, failure, and what the allocator is told wrong."""
+    parts = [f"ζ {row['zeta']:g}, ωn {row['omega_n_wing_rad_s']:g}/{row['omega_n_tail_rad_s']:g}/"
+             f"{row['omega_n_body_rad_s']:g} rad/s"]
+    if row["failure_surface"] == "none":
+        parts.append("no failure")
+    else:
+        kind = row["failure_kind"]
+        if kind == "locked":
+            what = "locked " + ("in place" if row["lock_position_deg"] is None else f"at {row['lock_position_deg']:g}°")
+        else:
+            what = f"loses {row['loss_fraction']:.0%}" if kind == "loss" else "floats"
+        parts.append(f"{row['failure_surface']} {what} at {row['failure_time_s']:g} s")
+    if row["effectiveness_error"]:
+        parts.append(f"G ±{row['effectiveness_error']:.0%} (seed {row['seed']})")
+    for key, label in (("model_zeta_error", "model ζ"), ("model_omega_n_error", "model ωn")):
+        if row[key]:
+            parts.append(f"{label} {row[key]:+.0%}")
+    if row["delay_steps"]:
+        parts.append(f"delay {row['delay_steps']} step{'s' if row['delay_steps'] > 1 else ''}")
+    return "; ".join(parts)
+
+
+def _g(x) -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
+
+
+def _outcome(row: dict) -> str:
+    if row["status"] == "failed":
+        return "FAILED: " + (row["error"] or "").strip().splitlines()[-1][:120]
+    if row["unstable"]:
+        return f"unstable at {row['unstable_time_s']:g} s"
+    return f"pitch MSE {_g(row['pitch_mse'])}, max {_g(row['pitch_max_err'])} rad/s"
+
+
+def format_summary(stats: list[dict], worst: dict[str, list[dict]], pairs: dict[tuple[str, str], dict]) -> str:
+    """The end-of-campaign summary as text (stats from :func:`allocator_stats`, worst from :func:`worst_runs`)."""
+    lines = [f"{'allocator':9s} {'runs':>6s} {'failed':>6s} {'unstable':>8s}   pitch MSE (rad/s)² of bounded runs: "
+             f"p50 / p90 / p99 / max      compute p99 ms: median / max   CPU"]
+    for s in stats:
+        lines.append(f"{s['allocator']:9s} {s['runs']:6d} {s['failed']:6d} {s['unstable']:8d}   "
+                     f"{_g(s['mse_p50']):>9s} / {_g(s['mse_p90'])} / {_g(s['mse_p99'])} / {_g(s['mse_max']):<9s}"
+                     f"               {_g(s['compute_p99_median_ms'])} / {_g(s['compute_p99_max_ms'])}"
+                     f"   {clock_text(s['cpu_s'] or 0.0)}")
+    for (ref, other), p in pairs.items():
+        lines.append(f"{ref} vs {other}: {p['cases']} cases flown by both; {ref} better in {p['reference_better']}; "
+                     f"unstable only with {other}: {p['only_other_unstable']}, only with {ref}: "
+                     f"{p['only_reference_unstable']}; median MSE ratio {other}/{ref} {_g(p['median_ratio'])}")
+    for allocator, rows in worst.items():
+        lines.append(f"worst runs of {allocator}:")
+        lines += [f"  {r['case_id']}  {_outcome(r)}  |  {describe_case(r)}" for r in rows]
+    return "\n".join(lines)
