@@ -22,6 +22,7 @@ from mpca.sim_client.campaign.cases import Case, truth_scenario
 from mpca.sim_client.campaign.driver import DATABASE_NAME, CampaignError, Plan, plan_campaign, run_campaign
 from mpca.sim_client.campaign.execute import Job
 from mpca.sim_client.campaign.flight import METRIC_COLUMNS, fly
+from mpca.sim_client.campaign.report import write_report
 from mpca.sim_client.campaign.spec import load_campaign_file, parse_campaign
 from mpca.sim_client.report import run_case
 
@@ -96,12 +97,18 @@ def test_a_case_that_raises_is_stored_as_failed_with_its_error(tiny):
     assert "ScenarioFileError" in row["error"] and "time_s = 99.0" in row["error"]
 
 
-def test_the_parquet_export(tiny):
+def test_the_parquet_export_and_the_report(tiny, tmp_path):
     plan, out, outcome, _, _ = tiny
     with duckdb.connect() as con:
         exported = con.execute(f"SELECT count(*), count(DISTINCT case_id) FROM read_parquet('{outcome.parquet}')"
                                ).fetchall()[0]
     assert exported == (17, 9)
+    page = write_report(plan, outcome.database, tmp_path / "report")
+    text = page.read_text()
+    for word in ("# Campaign `tiny`", "| mpca |", "| moic |", "distributions.png", "right_tail", "Worst runs"):
+        assert word in text
+    for name in re.findall(r"\]\(([^)]+\.png)\)", text):
+        assert (tmp_path / "report" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_an_output_with_runs_is_refused_without_resume_and_skipped_with_it(tiny):

@@ -75,7 +75,8 @@ def describe_case(row: dict) -> str:
     else:
         kind = row["failure_kind"]
         if kind == "locked":
-            what = "locked " + ("in place" if row["lock_position_deg"] is None else f"at {row['lock_position_deg']:g}°")
+            where = row["lock_position_deg"]
+            what = "locked " + ("in place" if where is None else f"at {where:g}°")
         else:
             what = f"loses {row['loss_fraction']:.0%}" if kind == "loss" else "floats"
         parts.append(f"{row['failure_surface']} {what} at {row['failure_time_s']:g} s")
