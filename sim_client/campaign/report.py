@@ -172,7 +172,8 @@ def _distributions(rows: list[dict], allocators: list[str], path: Path) -> Path:
     right.set(xscale="log", xlabel="compute time p99 of a run (ms)", ylabel="share of runs", title="Compute")
     for ax in (left, right):
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
