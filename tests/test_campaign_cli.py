@@ -6,6 +6,7 @@ import ray
 
 from mpca.sim_client.campaign.cli import main
 from mpca.sim_client.campaign.driver import DATABASE_NAME, plan_campaign, select_jobs
+from mpca.sim_client.campaign.execute import is_loopback
 from mpca.sim_client.campaign.progress import ProgressBar, clock_text, progress_line
 from mpca.sim_client.campaign.spec import parse_campaign
 from mpca.sim_client.campaign.store import ResultStore
@@ -71,3 +72,11 @@ def test_in_a_log_the_progress_is_a_line_a_second_and_one_at_the_end():
     lines = stream.getvalue().splitlines()
     assert [line.split("] ")[1].split(" runs")[0] for line in lines] == ["1/4", "3/4", "4/4"]
     assert "1 failed, 1 unstable" in lines[-1]
+
+
+@pytest.mark.parametrize("address, loopback", [("127.0.0.1:6379", True), ("localhost:6379", True),
+                                               ("ray://127.0.0.1:10001", True), ("[::1]:6379", True),
+                                               ("10.0.0.5:6379", False), ("ray://head:10001", False),
+                                               ("auto", False)])
+def test_which_addresses_are_loopback(address, loopback):
+    assert is_loopback(address) is loopback

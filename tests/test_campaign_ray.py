@@ -7,9 +7,11 @@ starts is stopped by its own pid, Ray's included, and Ray is shut down.
 import io
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 from dataclasses import replace
 from pathlib import Path
@@ -26,7 +28,9 @@ from mpca.sim_client.campaign.report import write_report
 from mpca.sim_client.campaign.spec import load_campaign_file, parse_campaign
 from mpca.sim_client.report import run_case
 
-from .conftest import ROOT, wait_until
+from mpca.sim_client.campaign.cli import main
+
+from .conftest import ROOT, free_port, wait_until
 
 # the deterministic metrics: every METRIC_COLUMNS but the clocks
 TRACKING = [c for c in METRIC_COLUMNS.values() if not c.startswith(("compute_", "call_", "run_wall"))]
@@ -145,19 +149,21 @@ def alive(pid: int) -> bool:
         return False
 
 
-class Campaign:
-    """``mpca-campaign`` in a subprocess; its stderr lines collected; stopped by its own pid (and its Ray's)."""
+class Process:
+    """A command in a subprocess; its output lines (stdout and stderr) collected; stopped by its own pid, and its
+    family by theirs."""
 
-    def __init__(self, *args: str):
-        self.proc = subprocess.Popen([sys.executable, "-m", "mpca.sim_client.campaign.cli", *args], cwd=ROOT,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    def __init__(self, command: list[str], env: dict | None = None):
+        self.proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                     env=env)
         self.lines: list[str] = []
         self.family: set[int] = set()
         self.killed: list[int] = []
-        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stderr), daemon=True)
+        self._reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)
         self._reader.start()
 
     def done(self) -> int:
+        """The runs done so far, from the campaign's progress lines."""
         counts = [int(m.group(1)) for line in list(self.lines) if (m := re.search(r"\] (\d+)/\d+ runs", line))]
         return max(counts, default=0)
 
@@ -179,26 +185,29 @@ class Campaign:
         assert wait_until(lambda: not any(alive(p) for p in self.family), timeout_s=30)
         self._reader.join(10)
         self.proc.stdout.close()
-        self.proc.stderr.close()
         return code
 
 
 @pytest.fixture
-def campaigns():
-    started: list[Campaign] = []
+def processes():
+    started: list[Process] = []
 
-    def start(*args: str) -> Campaign:
-        started.append(Campaign(*args))
+    def start(command: list[str], env: dict | None = None) -> Process:
+        started.append(Process(command, env))
         return started[-1]
 
     yield start
-    for c in started:
-        if c.proc.poll() is None:
-            c.signal(signal.SIGKILL)
-        c.stop()
+    for p in started:
+        if p.proc.poll() is None:
+            p.signal(signal.SIGKILL)
+        p.stop()
 
 
-def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(campaigns, tmp_path):
+def campaign_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "mpca.sim_client.campaign.cli", *args]
+
+
+def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(processes, tmp_path):
     path = tmp_path / "stops.toml"
     path.write_text('[campaign]\nname = "stops"\nallocators = ["mpca", "moic"]\nduration_s = 4.0\n'
                     '[grid]\nfailure_surface = ["right_tail", "left_flap"]\nfailure_time_s = [1.0]\n'
@@ -207,7 +216,7 @@ def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(campaigns, 
     out, total = tmp_path / "out", len(plan.jobs)
     assert total == 32
 
-    first = campaigns(str(path), "--out", str(out), "--workers", "1")
+    first = processes(campaign_command(str(path), "--out", str(out), "--workers", "1"))
     assert wait_until(lambda: first.done() >= 2 or first.proc.poll() is not None, timeout_s=300)
     first.signal(signal.SIGINT)                          # Ctrl-C: clean stop, Ray shut down by the campaign
     assert first.stop() == 130 and any("--resume continues" in line for line in first.lines)
@@ -215,7 +224,7 @@ def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(campaigns, 
     after_interrupt = stored(out / DATABASE_NAME)
     assert 2 <= len(after_interrupt) < total
 
-    second = campaigns(str(path), "--out", str(out), "--workers", "1", "--resume")
+    second = processes(campaign_command(str(path), "--out", str(out), "--workers", "1", "--resume"))
     assert wait_until(lambda: second.done() >= 2 or second.proc.poll() is not None, timeout_s=300)
     second.signal(signal.SIGKILL)                        # no chance to clean up: its Ray is killed by pid here
     assert second.stop() == -signal.SIGKILL
@@ -223,7 +232,7 @@ def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(campaigns, 
     assert len(after_interrupt) + 2 <= len(after_kill) < total
     assert all(after_kill[k] == row for k, row in after_interrupt.items())
 
-    last = campaigns(str(path), "--out", str(out), "--workers", "2", "--resume")
+    last = processes(campaign_command(str(path), "--out", str(out), "--workers", "2", "--resume"))
     assert last.stop() == 0
     final = stored(out / DATABASE_NAME)
     assert set(final) == {j.key for j in plan.jobs}
@@ -232,3 +241,44 @@ def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(campaigns, 
     for (case_id, _), row in final.items():
         assert row["status"] == "ok"
         assert_same_as_direct(row, cases[case_id], plan.vehicle)
+
+
+def test_a_campaign_joins_a_ray_cluster_by_address(processes, tmp_path, capsys):
+    port = free_port()
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0")  # all on 127.0.0.1
+    temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))      # short: Ray's socket paths must fit 107 bytes
+    try:
+        head = processes([str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", "--port", str(port),
+                          "--node-ip-address", "127.0.0.1", "--num-cpus", "2", "--include-dashboard", "false",
+                          "--disable-usage-stats", "--temp-dir", str(temp)], env)
+        assert wait_until(lambda: any("Ray runtime started" in line for line in head.lines), timeout_s=120)
+        path = tmp_path / "cluster.toml"
+        path.write_text('[campaign]\nname = "cluster"\nallocators = ["mpca", "pinv"]\nduration_s = 2.0\n'
+                        '[grid]\nfailure_surface = ["none", "body_flap"]\n')
+        out = tmp_path / "out"
+        assert main([str(path), "--out", str(out), "--address", f"127.0.0.1:{port}"]) == 0
+        assert not ray.is_initialized()
+        rows = stored(out / DATABASE_NAME)
+        assert len(rows) == 4 and all(r["status"] == "ok" for r in rows.values())
+        assert "4/4 runs stored" in capsys.readouterr().out
+        # the runs were flown by the cluster's workers (their logs are in its session), not by a Ray of our own
+        logs = " ".join(p.name for p in temp.glob("session_*/logs/worker-*.out"))
+        assert all(f"-{r['pid']}.out" in logs for r in rows.values())
+        assert list(temp.glob(f"session_*/logs/python-core-driver-*_{os.getpid()}.log"))
+        head.signal(signal.SIGTERM)
+        head.stop()
+    finally:
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_a_local_ray_lives_on_loopback_only():
+    from mpca.sim_client.campaign.execute import start_ray, stop_ray
+    try:
+        assert start_ray(None, 1) == 1
+        nodes = ray.nodes()
+        assert [n["NodeManagerAddress"] for n in nodes] == ["127.0.0.1"]
+        assert ray.get(ray.remote(lambda: ray.util.get_node_ip_address()).remote()) == "127.0.0.1"
+        assert ray.cluster_resources()["CPU"] == 1
+    finally:
+        stop_ray()
+    assert not ray.is_initialized()

@@ -11,8 +11,10 @@ round:
    times, (wall − Σ task times) / runs;
 3. the same with 2 workers: speed-up = wall(1 worker) / wall(2 workers).
 
-Ray's start (``ray.init``) is timed apart. Prints one line per round and the range over the rounds; ``--json``
-writes them. Run it on a quiet machine (check ``uptime``): the speed-up can only show the cores that are free.
+Ray's start (``ray.init``) is timed apart. Ray runs its workers at nice 15; here they run at this process's own
+niceness (``RAY_worker_niceness``), so that on a busy machine the in-process baseline and the workers compete
+for the cores alike. Prints one line per round and the range over the rounds; ``--json`` writes them. Run it on
+a quiet machine (check ``uptime``): the speed-up can only show the cores that are free.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+os.environ["RAY_worker_niceness"] = str(os.nice(0))   # the workers at this process's priority (docstring)
 
 from mpca.sim_client.campaign.driver import plan_campaign  # noqa: E402  (first: one BLAS thread before numpy)
 from mpca.sim_client.campaign.execute import Job, run_jobs, start_ray, stop_ray  # noqa: E402

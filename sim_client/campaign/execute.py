@@ -1,10 +1,13 @@
 """Execution on Ray: the thin shell that sends (case, allocator) jobs to Ray workers and hands back their rows.
 
-A local Ray (``ray.init(address="local")``: always a new instance, never one another user started) is bound to
-127.0.0.1 with no dashboard, usage statistics off and ``workers`` CPUs (default: all cores); with an address
-(``ray://host:10001`` or ``host:6379``) the campaign joins that cluster instead, and ``workers`` caps the tasks in
-flight (default: the cluster's CPUs). Every node must have this package installed, the same version (each row
-records the version its worker ran).
+A local Ray (``ray.init(address="local")``: always a new instance, never one another user started) has no
+dashboard, usage statistics off and ``workers`` CPUs (default: all cores), and every address of it is 127.0.0.1.
+Ray replaces a loopback node address by the machine's primary one unless ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER``
+is 0 (its switch for single-machine platforms), so that is set for a local Ray, and for a cluster whose address
+is on loopback (a driver on the head of a one-machine cluster). With an address (``ray://host:10001`` or
+``host:6379``) the campaign joins that cluster instead, and ``workers`` caps the tasks in flight (default: the
+cluster's CPUs). Every node must have this package installed, the same version (each row records the version its
+worker ran).
 
 One task flies one case with one allocator in-process (:func:`~.flight.result_row`, ``num_cpus=1``). The vehicle
 is put in the object store once. A case that raises comes back as a failed row from the task itself; a task that
@@ -26,9 +29,10 @@ from mpca.schemas.vehicle import Vehicle
 from .cases import Case
 from .flight import failed_row, result_row
 
-__all__ = ["Job", "start_ray", "stop_ray", "run_jobs", "LOCALHOST"]
+__all__ = ["Job", "start_ray", "stop_ray", "run_jobs", "is_loopback", "LOCALHOST"]
 
 LOCALHOST = "127.0.0.1"
+SINGLE_MACHINE = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"   # 0: Ray keeps a loopback node address (module docstring)
 WAIT_S = 0.5              # ray.wait timeout: how long a Ctrl-C may wait to be seen
 WINDOW_PER_WORKER = 2     # tasks in flight per worker: one running, one ready to start
 
@@ -45,21 +49,34 @@ class Job:
         return self.case.case_id, self.allocator
 
 
-def _ray():
-    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")   # before Ray is imported: no usage reports
+def _ray(loopback: bool | None = None):
+    """Ray, with usage statistics off and, when ``loopback`` is given, this node's addresses on 127.0.0.1 or not."""
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")   # read when Ray starts: no usage reports
+    if loopback is not None:
+        os.environ[SINGLE_MACHINE] = "0" if loopback else "1"
     import ray
+    if loopback is not None:
+        from ray._private import ray_constants   # Ray reads the switch once, on import: mirror it if imported already
+        ray_constants.ENABLE_RAY_CLUSTER = not loopback
     return ray
+
+
+def is_loopback(address: str) -> bool:
+    """Whether a Ray address (``host:port`` or ``ray://host:port``) names this machine's loopback interface."""
+    host = address.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host == "localhost" or host == "::1" or host.startswith("127.")
 
 
 def start_ray(address: str | None = None, workers: int | None = None) -> int:
     """Start a local Ray (``address`` None) or join a cluster; return how many tasks to keep running at once."""
-    ray = _ray()
+    ray = _ray(loopback=address is None or is_loopback(address))
     common = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.WARNING}
     if address is None:
         cpus = workers or os.cpu_count() or 1
         ray.init(address="local", num_cpus=cpus, _node_ip_address=LOCALHOST, **common)
         return cpus
-    ray.init(address=address, **common)
+    own = {"_node_ip_address": LOCALHOST} if is_loopback(address) and "://" not in address else {}
+    ray.init(address=address, **own, **common)
     total = max(1, int(ray.cluster_resources().get("CPU", 1)))
     return min(workers, total) if workers else total
 
