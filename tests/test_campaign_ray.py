@@ -115,6 +115,18 @@ def test_the_parquet_export_and_the_report(tiny, tmp_path):
         assert (tmp_path / "report" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_summary_names_each_allocators_worst_runs_with_their_parameters(tiny):
+    from mpca.sim_client.campaign.cli import _summary
+    plan, out, outcome, _, failing = tiny
+    text = _summary(outcome.database, [j.key for j in plan.jobs], ["mpca", "moic"])
+    assert "mpca vs moic: 8 cases flown by both" in text
+    assert "worst runs of mpca:" in text and "worst runs of moic:" in text
+    raised = text.split("runs that raised:\n")[1].splitlines()[0]
+    assert raised.startswith(f"  {failing.case_id} mpca  FAILED: ") and "ScenarioFileError" in raised
+    assert "time_s = 99.0" in raised
+    assert "right_tail locked at -2° at 1 s" in text and "delay 2 steps" in text and "G ±25%" in text
+
+
 def test_an_output_with_runs_is_refused_without_resume_and_skipped_with_it(tiny):
     plan, out, _, _, _ = tiny
     with pytest.raises(CampaignError, match="--resume"):

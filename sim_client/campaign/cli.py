@@ -22,7 +22,7 @@ from mpca.schemas.vehicle import VehicleFileError
 from .driver import CampaignError, plan_campaign, run_campaign
 from .spec import CampaignFileError, load_campaign_file
 from .store import ResultStore
-from .summary import allocator_stats, format_summary, pair_stats, worst_runs
+from .summary import allocator_stats, failed_runs, failure_table, format_summary, pair_stats, worst_runs
 
 PROG = "mpca-campaign"
 DEFAULT_OUT = Path("out") / "campaigns"
@@ -52,7 +52,8 @@ def _summary(database: Path, keys: list, allocators: list[str]) -> str:
         stats = allocator_stats(store, allocators)
         worst = {a: worst_runs(store, a) for a in allocators}
         pairs = {(allocators[0], other): pair_stats(store, allocators[0], other) for other in allocators[1:]}
-    return format_summary(stats, worst, pairs)
+        failures, failed = failure_table(store), failed_runs(store)
+    return format_summary(stats, worst, pairs, failures, failed)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,7 +11,7 @@ import math
 from .progress import clock_text
 from .store import ResultStore
 
-__all__ = ["allocator_stats", "worst_runs", "failure_table", "pair_stats", "describe_case", "format_summary"]
+__all__ = ["allocator_stats", "worst_runs", "failed_runs", "failure_table", "pair_stats", "describe_case", "format_summary"]
 
 WORST_SHOWN = 5
 
@@ -42,6 +42,11 @@ def worst_runs(store: ResultStore, allocator: str, n: int = WORST_SHOWN) -> list
         LIMIT ?""", [allocator, n])
 
 
+def failed_runs(store: ResultStore, n: int = WORST_SHOWN) -> list[dict]:
+    """Up to n runs that raised, in case order."""
+    return store.query("SELECT * FROM plan_runs WHERE status = 'failed' ORDER BY case_id, allocator LIMIT ?", [n])
+
+
 def failure_table(store: ResultStore) -> list[dict]:
     """Per allocator, failed surface and kind: runs, unstable, failed, median pitch MSE of the bounded ones."""
     return store.query(f"""
@@ -68,18 +73,18 @@ def pair_stats(store: ResultStore, reference: str, other: str) -> dict:
 
 def describe_case(row: dict) -> str:
     """A case's parameters in one line: actuators, failure, and what the allocator is told wrong."""
-    parts = [f"ζ {row['zeta']:g}, ωn {row['omega_n_wing_rad_s']:g}/{row['omega_n_tail_rad_s']:g}/"
-             f"{row['omega_n_body_rad_s']:g} rad/s"]
+    parts = [f"ζ {row['zeta']:.3g}, ωn {row['omega_n_wing_rad_s']:.3g}/{row['omega_n_tail_rad_s']:.3g}/"
+             f"{row['omega_n_body_rad_s']:.3g} rad/s"]
     if row["failure_surface"] == "none":
         parts.append("no failure")
     else:
         kind = row["failure_kind"]
         if kind == "locked":
             where = row["lock_position_deg"]
-            what = "locked " + ("in place" if where is None else f"at {where:g}°")
+            what = "locked " + ("in place" if where is None else f"at {where:.3g}°")
         else:
             what = f"loses {row['loss_fraction']:.0%}" if kind == "loss" else "floats"
-        parts.append(f"{row['failure_surface']} {what} at {row['failure_time_s']:g} s")
+        parts.append(f"{row['failure_surface']} {what} at {row['failure_time_s']:.3g} s")
     if row["effectiveness_error"]:
         parts.append(f"G ±{row['effectiveness_error']:.0%} (seed {row['seed']})")
     for key, label in (("model_zeta_error", "model ζ"), ("model_omega_n_error", "model ωn")):
@@ -102,20 +107,40 @@ def _outcome(row: dict) -> str:
     return f"pitch MSE {_g(row['pitch_mse'])}, max {_g(row['pitch_max_err'])} rad/s"
 
 
-def format_summary(stats: list[dict], worst: dict[str, list[dict]], pairs: dict[tuple[str, str], dict]) -> str:
-    """The end-of-campaign summary as text (stats from :func:`allocator_stats`, worst from :func:`worst_runs`)."""
-    lines = [f"{'allocator':9s} {'runs':>6s} {'failed':>6s} {'unstable':>8s}   pitch MSE (rad/s)² of bounded runs: "
-             f"p50 / p90 / p99 / max      compute p99 ms: median / max   CPU"]
+def _unstable_by_failure(failures: list[dict]) -> list[str]:
+    """One line per failed surface and kind where some allocator went unstable: ``unstable/runs`` per allocator."""
+    cells: dict[tuple[str, str], list[str]] = {}
+    for r in failures:
+        cells.setdefault((r["failure_surface"], r["failure_kind"]), []).append(
+            f"{r['allocator']} {r['unstable']}/{r['runs']}")
+    unstable = {(r["failure_surface"], r["failure_kind"]) for r in failures if r["unstable"]}
+    return [f"  {surface} {kind}: {', '.join(cells[(surface, kind)])}" for surface, kind in cells
+            if (surface, kind) in unstable]
+
+
+def format_summary(stats: list[dict], worst: dict[str, list[dict]], pairs: dict[tuple[str, str], dict],
+                   failures: list[dict] = (), failed: list[dict] = ()) -> str:
+    """The end-of-campaign summary as text (stats from :func:`allocator_stats`, worst from :func:`worst_runs`,
+    failures from :func:`failure_table`, failed from :func:`failed_runs`)."""
+    lines = ["pitch MSE (rad/s)² over the bounded runs; compute: each run's p99 step time, median and max over runs; "
+             "Σ wall: the runs' own wall time",
+             f"{'allocator':10s}{'runs':>6s}{'failed':>7s}{'unstable':>9s}{'MSE p50':>10s}{'p90':>10s}{'p99':>10s}"
+             f"{'max':>10s}{'compute p99 ms':>16s}{'max':>8s}{'Σ wall':>10s}"]
     for s in stats:
-        lines.append(f"{s['allocator']:9s} {s['runs']:6d} {s['failed']:6d} {s['unstable']:8d}   "
-                     f"{_g(s['mse_p50']):>9s} / {_g(s['mse_p90'])} / {_g(s['mse_p99'])} / {_g(s['mse_max']):<9s}"
-                     f"               {_g(s['compute_p99_median_ms'])} / {_g(s['compute_p99_max_ms'])}"
-                     f"   {clock_text(s['cpu_s'] or 0.0)}")
+        mse = "".join(f"{_g(s[k]):>10s}" for k in ("mse_p50", "mse_p90", "mse_p99", "mse_max"))
+        lines.append(f"{s['allocator']:10s}{s['runs']:6d}{s['failed']:7d}{s['unstable']:9d}{mse}"
+                     f"{_g(s['compute_p99_median_ms']):>16s}{_g(s['compute_p99_max_ms']):>8s}"
+                     f"{clock_text(s['cpu_s'] or 0.0):>10s}")
     for (ref, other), p in pairs.items():
         lines.append(f"{ref} vs {other}: {p['cases']} cases flown by both; {ref} better in {p['reference_better']}; "
                      f"unstable only with {other}: {p['only_other_unstable']}, only with {ref}: "
                      f"{p['only_reference_unstable']}; median MSE ratio {other}/{ref} {_g(p['median_ratio'])}")
-    for allocator, rows in worst.items():
-        lines.append(f"worst runs of {allocator}:")
-        lines += [f"  {r['case_id']}  {_outcome(r)}  |  {describe_case(r)}" for r in rows]
+    by_failure = _unstable_by_failure(list(failures))
+    if by_failure:
+        lines += ["unstable runs by failure (where any):", *by_failure]
+    sections = [(f"worst runs of {a}", [r for r in rows if r["status"] == "ok"]) for a, rows in worst.items()]
+    for title, rows in sections + [("runs that raised", list(failed))]:
+        if rows:
+            lines.append(f"{title}:")
+            lines += [f"  {r['case_id']} {r['allocator']}  {_outcome(r)}  |  {describe_case(r)}" for r in rows]
     return "\n".join(lines)
