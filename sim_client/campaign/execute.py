@@ -12,8 +12,8 @@ worker ran).
 One task flies one case with one allocator in-process (:func:`~.flight.result_row`, ``num_cpus=1``). The vehicle
 is put in the object store once. A case that raises comes back as a failed row from the task itself; a task that
 dies (a worker crash, a lost node: Ray retries it once) becomes a failed row here. The driver keeps a window of
-twice the concurrency in flight, so a stop cancels little. Ctrl-C (or SIGTERM) cancels what is in flight and
-returns; the caller has stored every row already handed back.
+twice the concurrency in flight, so a stop loses little work. Ctrl-C (or SIGTERM) returns at once; the caller has
+stored every row already handed back, and shutting Ray down stops the tasks in flight.
 """
 from __future__ import annotations
 
@@ -95,7 +95,8 @@ def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Calla
              concurrency: int) -> bool:
     """Fly ``jobs`` on the Ray this process has started or joined; call ``on_row`` with each row as it arrives.
 
-    Returns True when every job has run, False when stopped by Ctrl-C or SIGTERM (in-flight tasks cancelled).
+    Returns True when every job has run, False when stopped by Ctrl-C or SIGTERM (the tasks in flight are left to
+    the shutdown of Ray).
     """
     ray = _ray()
     remote = ray.remote(num_cpus=1, max_retries=1)(result_row)
@@ -118,8 +119,8 @@ def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Calla
                     row = failed_row(job.case, job.allocator, campaign, vehicle.m, f"{type(err).__name__}: {err}")
                 on_row(row)
     except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref, force=True)
+        # No ray.cancel: force-cancelling a task whose reply is on its way crashed the driver in Ray 2.61 ("Tried
+        # to complete task that was not pending"). The caller shuts Ray down, which stops what is in flight.
         return False
     finally:
         if main:
