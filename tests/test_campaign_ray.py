@@ -134,6 +134,14 @@ def test_an_output_with_runs_is_refused_without_resume_and_skipped_with_it(tiny)
                      out, stream=io.StringIO())
     again = run_campaign(plan, out, resume=True, stream=io.StringIO())
     assert again.ran == 0 and again.stored_after == 17 and not ray.is_initialized()
+    failing = plan.cases[-1]
+    before = stored(out / DATABASE_NAME)[(failing.case_id, "mpca")]
+    with pytest.raises(CampaignError):      # nothing is dropped before the refusal
+        run_campaign(plan, out, retry_failed=True, stream=io.StringIO())
+    retried = run_campaign(plan, out, resume=True, retry_failed=True, workers=1, stream=io.StringIO())
+    after = stored(out / DATABASE_NAME)[(failing.case_id, "mpca")]
+    assert retried.ran == 1 and retried.stored_after == 17 and not ray.is_initialized()   # flown again, failed again
+    assert after["status"] == "failed" and after["finished_at"] > before["finished_at"]
 
 
 # ---- a real subprocess, stopped twice and resumed -------------------------------------------------------------------

@@ -57,8 +57,8 @@ def select_jobs(jobs: tuple[Job, ...], stored: set[tuple[str, str]], limit: int 
     todo = [j for j in jobs if j.key not in stored]
     if limit is None:
         return todo
-    keep = list(dict.fromkeys(j.case.case_id for j in todo))[:max(limit, 0)]
-    return [j for j in todo if j.case.case_id in set(keep)]
+    keep = set(list(dict.fromkeys(j.case.case_id for j in todo))[:max(limit, 0)])
+    return [j for j in todo if j.case.case_id in keep]
 
 
 @dataclass(frozen=True)
@@ -76,14 +76,14 @@ class Outcome:
 
 def _to_run(store: ResultStore, plan: Plan, resume: bool, limit: int | None, retry_failed: bool) -> list[Job]:
     keys = {j.key for j in plan.jobs}
-    if retry_failed:
-        store.delete_failed(keys)
     stored = store.stored_keys() & keys
-    todo = select_jobs(plan.jobs, stored, limit)
-    if stored and todo and not resume:
+    if stored and not resume and (retry_failed or select_jobs(plan.jobs, stored, limit)):
         raise CampaignError(f"{store.path} already holds {len(stored)} of the {len(keys)} runs of this campaign: "
                             f"give --resume to run the other {len(keys) - len(stored)}, or another --out")
-    return todo
+    if retry_failed:
+        store.delete_failed(keys)
+        stored = store.stored_keys() & keys
+    return select_jobs(plan.jobs, stored, limit)
 
 
 def run_campaign(plan: Plan, out_dir: str | Path, *, address: str | None = None, workers: int | None = None,

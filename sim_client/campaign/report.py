@@ -30,7 +30,7 @@ __all__ = ["write_report", "map_cells", "UNSTABLE_DECADES"]
 
 UNSTABLE_DECADES = 4.0   # an unstable run against a bounded one: drawn as this many decades of MSE ratio
 MAX_CATEGORIES = 10      # an axis with more distinct values than this is binned
-BINS = 8
+BINS = 6                 # bins of a binned axis: a 1000-case campaign puts a few cases in each map cell
 TINY_MSE = 1e-300        # a perfect run (MSE 0) still has a ratio
 NUMERIC_AXES = ("zeta", "omega_n_wing_rad_s", "omega_n_tail_rad_s", "omega_n_body_rad_s", "failure_time_s",
                 "lock_position_deg", "loss_fraction", "effectiveness_error", "model_zeta_error",
