@@ -26,8 +26,10 @@ def test_the_wheel_installs_only_the_mpca_namespace(tmp_path):
     assert top == {"mpca"}
     assert "mpca/__init__.py" not in names      # a namespace: its subpackages are the repository's folders
     for expected in ("mpca/schemas/contract.py", "mpca/schemas/vehicles/x40a.toml", "mpca/schemas/mpca.xml",
-                     "mpca/service/allocation/mpca.py", "mpca/sim_client/loop.py"):
+                     "mpca/service/allocation/mpca.py", "mpca/sim_client/loop.py", "mpca/sim_client/campaign/cli.py",
+                     "mpca/schemas/campaigns/example.toml"):
         assert expected in names
     entry_points = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "mpca-allocator = mpca.service.cli:main" in entry_points
     assert "mpca-sim = mpca.sim_client.cli:main" in entry_points
+    assert "mpca-campaign = mpca.sim_client.campaign.cli:main" in entry_points
