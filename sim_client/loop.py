@@ -97,6 +97,7 @@ class Metrics:
     steps: int
 
     def to_dict(self) -> dict:
+        """The metrics by name (what the JSON of a run holds under its own keys)."""
         return asdict(self)
 
 
