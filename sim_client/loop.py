@@ -96,9 +96,7 @@ class Metrics:
     call_p99_ms: float
     steps: int
 
-    def to_dict(self) -> dict:
-        """The metrics by name (what the JSON of a run holds under its own keys)."""
-        return asdict(self)
+    to_dict = asdict   # the metrics by name, as a run's JSON holds them
 
 
 @dataclass(frozen=True)
