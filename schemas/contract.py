@@ -103,6 +103,10 @@ class RejectCause(IntEnum):
     UNKNOWN_SURFACE = 5
     INCOMPLETE = 6
     OTHER = 7
+    RUN_BUSY = 8   # another run's demand or failure report while one run is active on the vehicle id
+
+
+WIRE_REJECT_CAUSES = 12   # slots on the wire: rejected_by_cause[8] and its extension rejected_more_causes[4]
 
 
 class StatusFlags(IntFlag):
@@ -116,6 +120,7 @@ class StatusFlags(IntFlag):
     SATURATED = 16
     INPUT_REJECTED = 32
     FAILURE_ACTIVE = 64
+    FAILURE_UNCONFIRMED = 128   # the demand reports a failure not in force: not allocated, not to be used
 
 
 @dataclass(frozen=True)

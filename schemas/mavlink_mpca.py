@@ -406,8 +406,10 @@ MPCA_STATUS_FLAGS_INPUT_REJECTED = 32
 enums["MPCA_STATUS_FLAGS"][32] = EnumEntry("MPCA_STATUS_FLAGS_INPUT_REJECTED", """This step's input was rejected; the last good command is held.""")
 MPCA_STATUS_FLAGS_FAILURE_ACTIVE = 64
 enums["MPCA_STATUS_FLAGS"][64] = EnumEntry("MPCA_STATUS_FLAGS_FAILURE_ACTIVE", """At least one surface failure is in force.""")
-MPCA_STATUS_FLAGS_ENUM_END = 65
-enums["MPCA_STATUS_FLAGS"][65] = EnumEntry("MPCA_STATUS_FLAGS_ENUM_END", """""")
+MPCA_STATUS_FLAGS_FAILURE_UNCONFIRMED = 128
+enums["MPCA_STATUS_FLAGS"][128] = EnumEntry("MPCA_STATUS_FLAGS_FAILURE_UNCONFIRMED", """The demand reports a failure (its failure_mask) that the allocator does not have in force, after a restart say: nothing was allocated (method HOLD). The client must not use this command: it re-sends its failures and holds.""")
+MPCA_STATUS_FLAGS_ENUM_END = 129
+enums["MPCA_STATUS_FLAGS"][129] = EnumEntry("MPCA_STATUS_FLAGS_ENUM_END", """""")
 
 # MPCA_DEMAND_FLAGS
 enums["MPCA_DEMAND_FLAGS"] = Enum()
@@ -440,8 +442,10 @@ MPCA_REJECT_CAUSE_INCOMPLETE = 6
 enums["MPCA_REJECT_CAUSE"][6] = EnumEntry("MPCA_REJECT_CAUSE_INCOMPLETE", """A bundle missing its parts, or a frame cut short.""")
 MPCA_REJECT_CAUSE_OTHER = 7
 enums["MPCA_REJECT_CAUSE"][7] = EnumEntry("MPCA_REJECT_CAUSE_OTHER", """Any other invalid input (bad enum value, value out of range).""")
-MPCA_REJECT_CAUSE_ENUM_END = 8
-enums["MPCA_REJECT_CAUSE"][8] = EnumEntry("MPCA_REJECT_CAUSE_ENUM_END", """""")
+MPCA_REJECT_CAUSE_RUN_BUSY = 8
+enums["MPCA_REJECT_CAUSE"][8] = EnumEntry("MPCA_REJECT_CAUSE_RUN_BUSY", """A demand or failure report of another run while one run is active on this vehicle id (answered within the last 5 periods).""")
+MPCA_REJECT_CAUSE_ENUM_END = 9
+enums["MPCA_REJECT_CAUSE"][9] = EnumEntry("MPCA_REJECT_CAUSE_ENUM_END", """""")
 
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
@@ -6714,22 +6718,22 @@ class MAVLink_mpca_demand_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_MPCA_DEMAND
     msgname = "MPCA_DEMAND"
-    fieldnames = ["time_usec", "run_id", "sequence", "flags", "preview_count", "y_des", "preview"]
-    ordered_fieldnames = ["time_usec", "run_id", "sequence", "y_des", "preview", "flags", "preview_count"]
-    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "float", "float"]
+    fieldnames = ["time_usec", "run_id", "sequence", "flags", "preview_count", "y_des", "preview", "failure_mask"]
+    ordered_fieldnames = ["time_usec", "run_id", "sequence", "y_des", "preview", "flags", "preview_count", "failure_mask"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "float", "float", "uint8_t"]
     fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
     fieldenums_by_name: Dict[str, str] = {"flags": "MPCA_DEMAND_FLAGS"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
-    native_format = bytearray(b"<QIIffBB")
-    orders = [0, 1, 2, 5, 6, 3, 4]
-    lengths = [1, 1, 1, 3, 30, 1, 1]
-    array_lengths = [0, 0, 0, 3, 30, 0, 0]
+    native_format = bytearray(b"<QIIffBBB")
+    orders = [0, 1, 2, 5, 6, 3, 4, 7]
+    lengths = [1, 1, 1, 3, 30, 1, 1, 1]
+    array_lengths = [0, 0, 0, 3, 30, 0, 0, 0]
     crc_extra = 206
-    unpacker = struct.Struct("<QII3f30fBB")
+    unpacker = struct.Struct("<QII3f30fBBB")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, run_id: int, sequence: int, flags: int, preview_count: int, y_des: Sequence[float], preview: Sequence[float]):
+    def __init__(self, time_usec: int, run_id: int, sequence: int, flags: int, preview_count: int, y_des: Sequence[float], preview: Sequence[float], failure_mask: int = 0):
         MAVLink_message.__init__(self, MAVLink_mpca_demand_message.id, MAVLink_mpca_demand_message.msgname)
         self._fieldnames = MAVLink_mpca_demand_message.fieldnames
         self._instance_field = MAVLink_mpca_demand_message.instance_field
@@ -6741,9 +6745,10 @@ class MAVLink_mpca_demand_message(MAVLink_message):
         self.preview_count = preview_count
         self.y_des = y_des
         self.preview = preview
+        self.failure_mask = failure_mask
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.run_id, self.sequence, self.y_des[0], self.y_des[1], self.y_des[2], self.preview[0], self.preview[1], self.preview[2], self.preview[3], self.preview[4], self.preview[5], self.preview[6], self.preview[7], self.preview[8], self.preview[9], self.preview[10], self.preview[11], self.preview[12], self.preview[13], self.preview[14], self.preview[15], self.preview[16], self.preview[17], self.preview[18], self.preview[19], self.preview[20], self.preview[21], self.preview[22], self.preview[23], self.preview[24], self.preview[25], self.preview[26], self.preview[27], self.preview[28], self.preview[29], self.flags, self.preview_count), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.run_id, self.sequence, self.y_des[0], self.y_des[1], self.y_des[2], self.preview[0], self.preview[1], self.preview[2], self.preview[3], self.preview[4], self.preview[5], self.preview[6], self.preview[7], self.preview[8], self.preview[9], self.preview[10], self.preview[11], self.preview[12], self.preview[13], self.preview[14], self.preview[15], self.preview[16], self.preview[17], self.preview[18], self.preview[19], self.preview[20], self.preview[21], self.preview[22], self.preview[23], self.preview[24], self.preview[25], self.preview[26], self.preview[27], self.preview[28], self.preview[29], self.flags, self.preview_count, self.failure_mask), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -6851,22 +6856,22 @@ class MAVLink_mpca_allocator_status_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_MPCA_ALLOCATOR_STATUS
     msgname = "MPCA_ALLOCATOR_STATUS"
-    fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method", "stage_p50_us", "stage_p99_us"]
-    ordered_fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method", "stage_p50_us", "stage_p99_us"]
-    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "uint32_t", "uint32_t"]
+    fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method", "stage_p50_us", "stage_p99_us", "rejected_more_causes", "active_run_id"]
+    ordered_fieldnames = ["time_usec", "steps", "received", "answered", "rejected", "rejected_by_cause", "deadline_misses", "fallbacks", "stale_holds", "compute_p50_us", "compute_p99_us", "failure_mask", "method", "stage_p50_us", "stage_p99_us", "rejected_more_causes", "active_run_id"]
+    fieldtypes = ["uint64_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t", "uint8_t", "uint8_t", "uint32_t", "uint32_t", "uint32_t", "uint32_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {"method": "MPCA_METHOD"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "compute_p50_us": "us", "compute_p99_us": "us", "stage_p50_us": "us", "stage_p99_us": "us"}
-    native_format = bytearray(b"<QIIIIIIIIIIBBII")
-    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14]
-    lengths = [1, 1, 1, 1, 1, 8, 1, 1, 1, 1, 1, 1, 1, 4, 4]
-    array_lengths = [0, 0, 0, 0, 0, 8, 0, 0, 0, 0, 0, 0, 0, 4, 4]
+    native_format = bytearray(b"<QIIIIIIIIIIBBIIII")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16]
+    lengths = [1, 1, 1, 1, 1, 8, 1, 1, 1, 1, 1, 1, 1, 4, 4, 4, 1]
+    array_lengths = [0, 0, 0, 0, 0, 8, 0, 0, 0, 0, 0, 0, 0, 4, 4, 4, 0]
     crc_extra = 110
-    unpacker = struct.Struct("<QIIII8IIIIIIBB4I4I")
+    unpacker = struct.Struct("<QIIII8IIIIIIBB4I4I4II")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0)):
+    def __init__(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0), rejected_more_causes: Sequence[int] = (0, 0, 0, 0), active_run_id: int = 0):
         MAVLink_message.__init__(self, MAVLink_mpca_allocator_status_message.id, MAVLink_mpca_allocator_status_message.msgname)
         self._fieldnames = MAVLink_mpca_allocator_status_message.fieldnames
         self._instance_field = MAVLink_mpca_allocator_status_message.instance_field
@@ -6886,9 +6891,11 @@ class MAVLink_mpca_allocator_status_message(MAVLink_message):
         self.method = method
         self.stage_p50_us = stage_p50_us
         self.stage_p99_us = stage_p99_us
+        self.rejected_more_causes = rejected_more_causes
+        self.active_run_id = active_run_id
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.steps, self.received, self.answered, self.rejected, self.rejected_by_cause[0], self.rejected_by_cause[1], self.rejected_by_cause[2], self.rejected_by_cause[3], self.rejected_by_cause[4], self.rejected_by_cause[5], self.rejected_by_cause[6], self.rejected_by_cause[7], self.deadline_misses, self.fallbacks, self.stale_holds, self.compute_p50_us, self.compute_p99_us, self.failure_mask, self.method, self.stage_p50_us[0], self.stage_p50_us[1], self.stage_p50_us[2], self.stage_p50_us[3], self.stage_p99_us[0], self.stage_p99_us[1], self.stage_p99_us[2], self.stage_p99_us[3]), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.steps, self.received, self.answered, self.rejected, self.rejected_by_cause[0], self.rejected_by_cause[1], self.rejected_by_cause[2], self.rejected_by_cause[3], self.rejected_by_cause[4], self.rejected_by_cause[5], self.rejected_by_cause[6], self.rejected_by_cause[7], self.deadline_misses, self.fallbacks, self.stale_holds, self.compute_p50_us, self.compute_p99_us, self.failure_mask, self.method, self.stage_p50_us[0], self.stage_p50_us[1], self.stage_p50_us[2], self.stage_p50_us[3], self.stage_p99_us[0], self.stage_p99_us[1], self.stage_p99_us[2], self.stage_p99_us[3], self.rejected_more_causes[0], self.rejected_more_causes[1], self.rejected_more_causes[2], self.rejected_more_causes[3], self.active_run_id), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17639,7 +17646,7 @@ class MAVLink(object):
         """
         self.send(self.mpca_actuator_state_encode(time_usec, run_id, sequence, surface_count, position, rate), force_mavlink1=force_mavlink1)
 
-    def mpca_demand_encode(self, time_usec: int, run_id: int, sequence: int, flags: int, preview_count: int, y_des: Sequence[float], preview: Sequence[float]) -> MAVLink_mpca_demand_message:
+    def mpca_demand_encode(self, time_usec: int, run_id: int, sequence: int, flags: int, preview_count: int, y_des: Sequence[float], preview: Sequence[float], failure_mask: int = 0) -> MAVLink_mpca_demand_message:
         """
         Demand bundle, last part: the angular-acceleration demand with its
         preview.
@@ -17651,11 +17658,12 @@ class MAVLink(object):
         preview_count             : Number of preview steps n (0..10). (type:uint8_t)
         y_des                     : Intercept-corrected demand y_des(k): roll, pitch, yaw (rad/s^2). (type:float)
         preview                   : y_des(k+1..k+10), 10x3 row-major (rad/s^2); rows n..9 are 0. (type:float)
+        failure_mask              : Bit j set: the client has reported surface j failed and takes that failure to be in force. A bit the allocator does not have in force makes it answer FAILURE_UNCONFIRMED without allocating. (type:uint8_t)
 
         """
-        return MAVLink_mpca_demand_message(time_usec, run_id, sequence, flags, preview_count, y_des, preview)
+        return MAVLink_mpca_demand_message(time_usec, run_id, sequence, flags, preview_count, y_des, preview, failure_mask)
 
-    def mpca_demand_send(self, time_usec: int, run_id: int, sequence: int, flags: int, preview_count: int, y_des: Sequence[float], preview: Sequence[float], force_mavlink1: bool = False) -> None:
+    def mpca_demand_send(self, time_usec: int, run_id: int, sequence: int, flags: int, preview_count: int, y_des: Sequence[float], preview: Sequence[float], failure_mask: int = 0, force_mavlink1: bool = False) -> None:
         """
         Demand bundle, last part: the angular-acceleration demand with its
         preview.
@@ -17667,9 +17675,10 @@ class MAVLink(object):
         preview_count             : Number of preview steps n (0..10). (type:uint8_t)
         y_des                     : Intercept-corrected demand y_des(k): roll, pitch, yaw (rad/s^2). (type:float)
         preview                   : y_des(k+1..k+10), 10x3 row-major (rad/s^2); rows n..9 are 0. (type:float)
+        failure_mask              : Bit j set: the client has reported surface j failed and takes that failure to be in force. A bit the allocator does not have in force makes it answer FAILURE_UNCONFIRMED without allocating. (type:uint8_t)
 
         """
-        self.send(self.mpca_demand_encode(time_usec, run_id, sequence, flags, preview_count, y_des, preview), force_mavlink1=force_mavlink1)
+        self.send(self.mpca_demand_encode(time_usec, run_id, sequence, flags, preview_count, y_des, preview, failure_mask), force_mavlink1=force_mavlink1)
 
     def mpca_failure_encode(self, time_usec: int, run_id: int, surface: int, kind: int, position: float, loss_fraction: float) -> MAVLink_mpca_failure_message:
         """
@@ -17739,7 +17748,7 @@ class MAVLink(object):
         """
         self.send(self.mpca_surface_commands_encode(time_usec, run_id, sequence, surface_count, command, unallocated, saturation, method, status_flags, iterations, compute_time_us), force_mavlink1=force_mavlink1)
 
-    def mpca_allocator_status_encode(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0)) -> MAVLink_mpca_allocator_status_message:
+    def mpca_allocator_status_encode(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0), rejected_more_causes: Sequence[int] = (0, 0, 0, 0), active_run_id: int = 0) -> MAVLink_mpca_allocator_status_message:
         """
         Allocator health, at 5 Hz. Counters are cumulative since the allocator
         started; received = answered + rejected.
@@ -17759,11 +17768,13 @@ class MAVLink(object):
         method                    : Configured method. (type:uint8_t, values:MPCA_METHOD)
         stage_p50_us              : Median time of each stage of a step over the recent window: decode (arrival to a checked demand), allocate, encode, publish. [us] (type:uint32_t)
         stage_p99_us              : 99th percentile of the same stages. [us] (type:uint32_t)
+        rejected_more_causes        : Rejected input packets of MPCA_REJECT_CAUSE 8..11, continuing rejected_by_cause. (type:uint32_t)
+        active_run_id             : The run that owns this vehicle id now (its demands are answered, any other run's are rejected as RUN_BUSY); 0 when none is active (no demand yet, or none for 5 periods). (type:uint32_t)
 
         """
-        return MAVLink_mpca_allocator_status_message(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method, stage_p50_us, stage_p99_us)
+        return MAVLink_mpca_allocator_status_message(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method, stage_p50_us, stage_p99_us, rejected_more_causes, active_run_id)
 
-    def mpca_allocator_status_send(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0), force_mavlink1: bool = False) -> None:
+    def mpca_allocator_status_send(self, time_usec: int, steps: int, received: int, answered: int, rejected: int, rejected_by_cause: Sequence[int], deadline_misses: int, fallbacks: int, stale_holds: int, compute_p50_us: int, compute_p99_us: int, failure_mask: int, method: int, stage_p50_us: Sequence[int] = (0, 0, 0, 0), stage_p99_us: Sequence[int] = (0, 0, 0, 0), rejected_more_causes: Sequence[int] = (0, 0, 0, 0), active_run_id: int = 0, force_mavlink1: bool = False) -> None:
         """
         Allocator health, at 5 Hz. Counters are cumulative since the allocator
         started; received = answered + rejected.
@@ -17783,9 +17794,11 @@ class MAVLink(object):
         method                    : Configured method. (type:uint8_t, values:MPCA_METHOD)
         stage_p50_us              : Median time of each stage of a step over the recent window: decode (arrival to a checked demand), allocate, encode, publish. [us] (type:uint32_t)
         stage_p99_us              : 99th percentile of the same stages. [us] (type:uint32_t)
+        rejected_more_causes        : Rejected input packets of MPCA_REJECT_CAUSE 8..11, continuing rejected_by_cause. (type:uint32_t)
+        active_run_id             : The run that owns this vehicle id now (its demands are answered, any other run's are rejected as RUN_BUSY); 0 when none is active (no demand yet, or none for 5 periods). (type:uint32_t)
 
         """
-        self.send(self.mpca_allocator_status_encode(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method, stage_p50_us, stage_p99_us), force_mavlink1=force_mavlink1)
+        self.send(self.mpca_allocator_status_encode(time_usec, steps, received, answered, rejected, rejected_by_cause, deadline_misses, fallbacks, stale_holds, compute_p50_us, compute_p99_us, failure_mask, method, stage_p50_us, stage_p99_us, rejected_more_causes, active_run_id), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

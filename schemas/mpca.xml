@@ -69,6 +69,9 @@
       <entry value="64" name="MPCA_STATUS_FLAGS_FAILURE_ACTIVE">
         <description>At least one surface failure is in force.</description>
       </entry>
+      <entry value="128" name="MPCA_STATUS_FLAGS_FAILURE_UNCONFIRMED">
+        <description>The demand reports a failure (its failure_mask) that the allocator does not have in force, after a restart say: nothing was allocated (method HOLD). The client must not use this command: it re-sends its failures and holds.</description>
+      </entry>
     </enum>
     <enum name="MPCA_DEMAND_FLAGS" bitmask="true">
       <description>Flags of one demand bundle.</description>
@@ -108,6 +111,9 @@
       <entry value="7" name="MPCA_REJECT_CAUSE_OTHER">
         <description>Any other invalid input (bad enum value, value out of range).</description>
       </entry>
+      <entry value="8" name="MPCA_REJECT_CAUSE_RUN_BUSY">
+        <description>A demand or failure report of another run while one run is active on this vehicle id (answered within the last 5 periods).</description>
+      </entry>
     </enum>
   </enums>
   <messages>
@@ -138,6 +144,8 @@
       <field type="uint8_t" name="preview_count">Number of preview steps n (0..10).</field>
       <field type="float[3]" name="y_des">Intercept-corrected demand y_des(k): roll, pitch, yaw (rad/s^2).</field>
       <field type="float[30]" name="preview">y_des(k+1..k+10), 10x3 row-major (rad/s^2); rows n..9 are 0.</field>
+      <extensions/>
+      <field type="uint8_t" name="failure_mask">Bit j set: the client has reported surface j failed and takes that failure to be in force. A bit the allocator does not have in force makes it answer FAILURE_UNCONFIRMED without allocating.</field>
     </message>
     <message id="53003" name="MPCA_FAILURE">
       <description>Failure status of one surface (sent when it changes, and may be repeated).</description>
@@ -180,6 +188,8 @@
       <extensions/>
       <field type="uint32_t[4]" name="stage_p50_us" units="us">Median time of each stage of a step over the recent window: decode (arrival to a checked demand), allocate, encode, publish.</field>
       <field type="uint32_t[4]" name="stage_p99_us" units="us">99th percentile of the same stages.</field>
+      <field type="uint32_t[4]" name="rejected_more_causes">Rejected input packets of MPCA_REJECT_CAUSE 8..11, continuing rejected_by_cause.</field>
+      <field type="uint32_t" name="active_run_id">The run that owns this vehicle id now (its demands are answered, any other run's are rejected as RUN_BUSY); 0 when none is active (no demand yet, or none for 5 periods).</field>
     </message>
   </messages>
 </mavlink>

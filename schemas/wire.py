@@ -36,8 +36,8 @@ import numpy as np
 
 from . import frames
 from . import mavlink_mpca as mav
-from .contract import (AXES, MAX_PREVIEW_STEPS, MAX_SURFACES, AllocationResult, Demand, Failure, FailureKind,
-                       Method, RejectCause, SolveStatus, StatusFlags)
+from .contract import (AXES, MAX_PREVIEW_STEPS, MAX_SURFACES, WIRE_REJECT_CAUSES, AllocationResult, Demand, Failure,
+                       FailureKind, Method, RejectCause, SolveStatus, StatusFlags)
 
 # pymavlink's MAV_IGNORE_CRC environment switch would let corrupt frames through: never on this wire.
 mav.MAVLINK_IGNORE_CRC = 0
@@ -211,15 +211,19 @@ class DemandPacket:
     theta: tuple[float, float, float]   # Mach, alpha (rad), dynamic pressure (Pa)
     demand: Demand
     lockstep: bool = False              # the simulator waits for each command
+    failure_mask: int = 0               # bit j: the client takes surface j's reported failure to be in force
 
 
 def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, time_usec: int,
-                  theta: Sequence[float] = (0.0, 0.0, 0.0), new_run: bool = False, lockstep: bool = False) -> bytes:
+                  theta: Sequence[float] = (0.0, 0.0, 0.0), new_run: bool = False, lockstep: bool = False,
+                  failure_mask: int = 0) -> bytes:
     """The demand-bundle packet: MPCA_EFFECTIVENESS, MPCA_ACTUATOR_STATE (if the demand has one), MPCA_DEMAND.
 
-    ``sequence`` defaults to ``demand.sequence``. ValueError for shapes the wire cannot carry
-    (m outside 1..8, preview longer than 10, actuator state not 2m) or integers out of range.
+    ``sequence`` defaults to ``demand.sequence``. ``failure_mask``: the failures the client has reported and
+    takes to be in force (bit j: surface j). ValueError for shapes the wire cannot carry (m outside 1..8, preview
+    longer than 10, actuator state not 2m) or integers out of range.
     """
+    mask = _check_uint("failure_mask", failure_mask, MAX_SURFACES)
     seq = _check_uint("sequence", demand.sequence if sequence is None else sequence, 32)
     run = _check_uint("run_id", run_id, 32)
     t_us = _check_uint("time_usec", time_usec, 64)
@@ -243,7 +247,7 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
         parts.append(_sim_frame(mav.MAVLink_mpca_actuator_state_message(t_us, run, seq, m, position, rate), seq))
         flags |= DemandFlags.HAS_ACTUATOR_STATE
     parts.append(_sim_frame(mav.MAVLink_mpca_demand_message(t_us, run, seq, int(flags), p32.shape[0], y32.tolist(),
-                                                            _padded(p32, MAX_PREVIEW_STEPS, AXES)), seq))
+                                                            _padded(p32, MAX_PREVIEW_STEPS, AXES), mask), seq))
     return b"".join(parts)
 
 
@@ -296,7 +300,8 @@ def decode_demand(messages: Sequence[MAVLinkMessage], m: int) -> DemandPacket:
 
     WireError causes: INCOMPLETE (effectiveness or demand missing, actuator state announced but missing, parts for
     different run/sequence/time), BAD_DIMENSION (surface_count != m, preview_count > 10, non-zero padding),
-    NOT_FINITE (NaN/inf anywhere in the bundle), OTHER (foreign or duplicate messages, unknown flag bits).
+    NOT_FINITE (NaN/inf anywhere in the bundle), UNKNOWN_SURFACE (a failure_mask bit for a surface >= m),
+    OTHER (foreign or duplicate messages, unknown flag bits).
     """
     return _demand(_bundle_of_messages(messages), _check_m(m))
 
@@ -341,6 +346,8 @@ def _demand(bundle: dict, m: int) -> DemandPacket:
     if any(any(g[row * MAX_SURFACES + m:(row + 1) * MAX_SURFACES]) for row in range(AXES)):
         raise WireError(RejectCause.BAD_DIMENSION, f"effectiveness columns {m}..7 must be 0 (wrong stride?)")
     _zero_padding("preview", dem["preview"], AXES * n)
+    if dem["failure_mask"] >> m:
+        raise WireError(RejectCause.UNKNOWN_SURFACE, f"failure_mask 0x{dem['failure_mask']:02x} names a surface >= {m}")
     state = ()
     if act is not None:
         _zero_padding("actuator position", act["position"], m)
@@ -354,7 +361,7 @@ def _demand(bundle: dict, m: int) -> DemandPacket:
     flags = dem["flags"]
     return DemandPacket(run_id=dem["run_id"], sequence=dem["sequence"], time_usec=dem["time_usec"],
                         new_run=bool(flags & _NEW_RUN), theta=tuple(eff["theta"]), demand=demand,
-                        lockstep=bool(flags & _LOCKSTEP))
+                        lockstep=bool(flags & _LOCKSTEP), failure_mask=dem["failure_mask"])
 
 
 _NEW_RUN, _LOCKSTEP, _HAS_STATE = int(DemandFlags.NEW_RUN), int(DemandFlags.LOCKSTEP), int(DemandFlags.HAS_ACTUATOR_STATE)
@@ -508,8 +515,10 @@ class StatusReport:
     method: Method = Method.MPCA   # configured method
     stage_p50_us: tuple[int, ...] = (0,) * 4   # decode, allocate, encode, publish (wire.STAGES)
     stage_p99_us: tuple[int, ...] = (0,) * 4
+    active_run_id: int = 0         # the run that owns the vehicle id now; 0: none active
 
 
+_BASE_CAUSES = 8   # rejected_by_cause[8]; causes 8.. are in the extension rejected_more_causes
 _STATUS_COUNTERS = ("steps", "received", "answered", "rejected", "deadline_misses", "fallbacks", "stale_holds",
                     "compute_p50_us", "compute_p99_us")
 
@@ -519,13 +528,15 @@ def encode_status(report: StatusReport, *, link_seq: int = 0) -> bytes:
     by_cause = tuple(report.rejected_by_cause)
     if len(by_cause) != len(RejectCause):
         raise ValueError(f"rejected_by_cause must have {len(RejectCause)} entries, got {len(by_cause)}")
+    slots = [_check_uint("rejected_by_cause", c, 32) for c in by_cause] + [0] * (WIRE_REJECT_CAUSES - len(by_cause))
     counters = {name: _check_uint(name, getattr(report, name), 32) for name in _STATUS_COUNTERS}
     msg = mav.MAVLink_mpca_allocator_status_message(
         time_usec=_check_uint("time_usec", report.time_usec, 64),
-        rejected_by_cause=[_check_uint("rejected_by_cause", c, 32) for c in by_cause],
+        rejected_by_cause=slots[:_BASE_CAUSES], rejected_more_causes=slots[_BASE_CAUSES:],
         failure_mask=_check_uint("failure_mask", report.failure_mask, 8), method=int(Method(report.method)),
         stage_p50_us=[_check_uint("stage_p50_us", v, 32) for v in report.stage_p50_us],
-        stage_p99_us=[_check_uint("stage_p99_us", v, 32) for v in report.stage_p99_us], **counters)
+        stage_p99_us=[_check_uint("stage_p99_us", v, 32) for v in report.stage_p99_us],
+        active_run_id=_check_uint("active_run_id", report.active_run_id, 32), **counters)
     return _allocator_frame(msg, link_seq)
 
 
@@ -536,7 +547,8 @@ def decode_status(message: MAVLinkMessage) -> StatusReport:
         method = Method(message.method)
     except ValueError:
         raise WireError(RejectCause.OTHER, f"unknown method {message.method}") from None
-    return StatusReport(time_usec=message.time_usec, rejected_by_cause=tuple(message.rejected_by_cause),
+    slots = tuple(message.rejected_by_cause) + tuple(message.rejected_more_causes)
+    return StatusReport(time_usec=message.time_usec, rejected_by_cause=slots[:len(RejectCause)],
                         failure_mask=message.failure_mask, method=method,
                         stage_p50_us=tuple(message.stage_p50_us), stage_p99_us=tuple(message.stage_p99_us),
-                        **{name: getattr(message, name) for name in _STATUS_COUNTERS})
+                        active_run_id=message.active_run_id, **{name: getattr(message, name) for name in _STATUS_COUNTERS})

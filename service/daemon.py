@@ -60,10 +60,10 @@ class AllocatorDaemon:
         """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
         is rejected), timing each stage."""
         with self._lock:
-            self.last_demand_s, self._stale_published_s = arrival_s, None
             server = self.server
             outcome = server.demand(data, arrival_s)
-            if outcome is not None:
+            if outcome is not None:   # only the run that owns the vehicle id keeps it from going stale
+                self.last_demand_s, self._stale_published_s = arrival_s, None
                 answered = time.perf_counter()
                 packet = server.commands_packet(outcome)
                 encoded = time.perf_counter()

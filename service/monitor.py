@@ -2,8 +2,10 @@
 
 A :class:`StepMonitor` runs a short fixed pipeline per demand, like PX4's allocator module:
 
-1. the demand is checked as the public API checks it (``mpca.service.allocator.check_demand``), and a sequence
-   number that goes backwards within one run is rejected (a new run restarts numbering);
+1. the demand is checked as the public API checks it (``mpca.service.allocator.check_demand``); a demand of
+   another run while one run is active (answered within ``STALE_PERIODS`` periods) is rejected as RUN_BUSY, and
+   a sequence number that goes backwards within one run as SEQUENCE_BACKWARDS (a new run restarts numbering);
+   a demand whose failure mask names a failure not in force is answered FAILURE_UNCONFIRMED, held, not allocated;
 2. the stages of the :class:`FallbackChain` run in order, each with its solvers' time limit set inside its
    share of the budget (real time only): the first stage whose answer is usable, finite and ready within its
    share is sent; the last stage's usable answer is sent whenever it comes; when none is, the last command is
@@ -121,6 +123,8 @@ class StepMonitor:
         self.last_time_usec = 0
         self.compute_times_s: list[float] = []   # recent steps, for p50/p99 in the status
         self.rejection: tuple[RejectCause, str] | None = None   # why the last refused demand was refused
+        self.stale_after_s = STALE_PERIODS * SAMPLE_PERIOD_S    # a run without a demand this long is no longer active
+        self.last_answered_s: float | None = None                # arrival of the active run's last answered demand
 
     @property
     def primary_method(self) -> Method:
@@ -133,6 +137,27 @@ class StepMonitor:
         if is_demand:
             self.counters.received += 1
             self.counters.rejected += 1
+
+    def active_run(self, now_s: float) -> int | None:
+        """The run that owns the vehicle id at ``now_s``: the last one answered, unless it has gone stale."""
+        if self.run_id is None or self.last_answered_s is None or now_s - self.last_answered_s > self.stale_after_s:
+            return None
+        return self.run_id
+
+    def refuses_run(self, run_id: int, now_s: float) -> bool:
+        """Whether an input of ``run_id`` must be refused as RUN_BUSY: another run is active."""
+        active = self.active_run(now_s)
+        return active is not None and active != run_id
+
+    def report_failure(self, run_id: int, failure: Failure) -> bool:
+        """A failure report of run ``run_id``: applied (True), or refused as RUN_BUSY while another run is active
+        (counted; False)."""
+        if self.refuses_run(run_id, self.clock()):
+            self.reject(RejectCause.RUN_BUSY, is_demand=False)
+            self.rejection = (RejectCause.RUN_BUSY, f"failure report of run {run_id} while run {self.run_id} is active")
+            return False
+        self.set_failure(failure)
+        return True
 
     def set_failure(self, failure: Failure) -> None:
         """A failure report (already validated against the vehicle): every stage reconfigures."""
@@ -179,20 +204,27 @@ class StepMonitor:
             self._spare = self._prepared_chain()
 
     def step(self, demand: Demand, run_id: int, sequence: int, arrival_s: float, lockstep: bool = False,
-             new_run: bool = False, time_usec: int = 0) -> StepOutcome | None:
+             new_run: bool = False, time_usec: int = 0, failure_mask: int = 0) -> StepOutcome | None:
         """Allocate one demand; None (and counted by cause) when it does not fit the vehicle
-        (:class:`~mpca.service.allocator.DemandError`) or its sequence number goes backwards."""
+        (:class:`~mpca.service.allocator.DemandError`), another run is active, or its sequence number goes
+        backwards. ``failure_mask``: the failures the client takes to be in force; one that is not (this allocator
+        restarted, say) gets the last command back flagged FAILURE_UNCONFIRMED, and nothing is allocated."""
         try:
             demand = check_demand(demand, self.vehicle.m)
         except DemandError as err:
             return self._refuse(err.cause, str(err))
+        if self.refuses_run(run_id, arrival_s):
+            return self._refuse(RejectCause.RUN_BUSY, f"demand of run {run_id} while run {self.run_id} is active")
         if new_run or run_id != self.run_id:
             self._new_run(run_id)
         elif self.last_sequence is not None and sequence <= self.last_sequence:
             return self._refuse(RejectCause.SEQUENCE_BACKWARDS, f"sequence {sequence} after {self.last_sequence}")
         self.counters.received += 1
-        self.last_sequence = sequence
-        result, method, flags = self._run_chain(demand, arrival_s, lockstep)
+        self.last_sequence, self.last_answered_s = sequence, arrival_s
+        if failure_mask & ~self.failure_mask:
+            result, method, flags = self._hold(demand), Method.HOLD, StatusFlags.FAILURE_UNCONFIRMED
+        else:
+            result, method, flags = self._run_chain(demand, arrival_s, lockstep)
         if result.status == SolveStatus.INACCURATE:
             flags |= StatusFlags.SOLVER_INACCURATE
         if np.any(result.saturation):
@@ -245,7 +277,7 @@ class StepMonitor:
         """Warm the chain (:meth:`_warm`) and start with a clean slate: the first real demand finds the code paths,
         caches and libraries warm (the first ever step costs ~5 ms more) and the solvers set up."""
         self._warm(self.chain)
-        self.run_id, self.last_sequence, self._fresh = None, None, True
+        self.run_id, self.last_sequence, self._fresh, self.last_answered_s = None, None, True, None
         self.counters = Counters()
 
     def _warm(self, chain: FallbackChain) -> None:

@@ -91,14 +91,20 @@ class PacketServer:
             self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
             return None
         self.last_packet, self.decoded_s = packet, time.perf_counter()
-        if packet.demand.actuator_state is not None:
-            self.last_position = packet.demand.actuator_state[:self.m].copy()
         started = time.perf_counter()
         outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
-                                    lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec)
+                                    lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec,
+                                    failure_mask=packet.failure_mask)
         if outcome is None:
             cause, reason = self.monitor.rejection
             self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {reason}")
+            return None
+        if packet.demand.actuator_state is not None:   # measured by the run that owns the vehicle id
+            self.last_position = packet.demand.actuator_state[:self.m].copy()
+        if outcome.flags & StatusFlags.FAILURE_UNCONFIRMED:
+            self.log.warning("step:FAILURE_UNCONFIRMED", f"run {packet.run_id} reports failures "
+                             f"0x{packet.failure_mask:02x}, in force 0x{self.monitor.failure_mask:02x}: "
+                             "answered FAILURE_UNCONFIRMED until the client re-sends them")
         elif outcome.flags & StatusFlags.DEADLINE_MISS:
             self.log.warning("step:DEADLINE_MISS", f"deadline miss at sequence {outcome.sequence}: "
                              f"{outcome.compute_time_s * 1e3:.1f} ms ({(started - arrival_s) * 1e3:.1f} ms queued), "
@@ -109,8 +115,11 @@ class PacketServer:
         """Parse and apply a failure packet (counted and logged when rejected)."""
         try:
             for message in wire.parse_packet(data):
-                _, failure = wire.decode_failure(message, self.m)
-                self.monitor.set_failure(failure)
+                run_id, failure = wire.decode_failure(message, self.m)
+                if not self.monitor.report_failure(run_id, failure):
+                    self.log.warning("failure:RUN_BUSY", f"failure report rejected (RUN_BUSY): "
+                                                         f"{self.monitor.rejection[1]}")
+                    continue
                 log.warning("failure reported: surface %d (%s) %s", failure.surface,
                             self.monitor.vehicle.surfaces[failure.surface].name, failure.kind.name)
         except wire.WireError as err:
@@ -133,4 +142,5 @@ class PacketServer:
             time_usec=int(time.time() * 1e6), steps=c.steps, received=c.received, answered=c.answered,
             rejected=c.rejected, rejected_by_cause=tuple(c.rejected_by_cause), deadline_misses=c.deadline_misses,
             fallbacks=c.fallbacks, stale_holds=c.stale_holds, compute_p50_us=p50, compute_p99_us=p99,
-            failure_mask=self.monitor.failure_mask, method=int(self.monitor.primary_method)))
+            failure_mask=self.monitor.failure_mask, method=int(self.monitor.primary_method),
+            active_run_id=self.monitor.active_run(self.monitor.clock()) or 0))

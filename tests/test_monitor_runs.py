@@ -1,14 +1,39 @@
-"""Runs through the deadline monitor: every run starts from the same state, on solvers set up in idle time."""
+"""Runs through the deadline monitor: every run starts from the same state, on solvers set up in idle time; one run
+owns the vehicle id while it is active; a demand that reports a failure not in force is not allocated."""
 from __future__ import annotations
 
 import numpy as np
 
-from mpca.schemas.contract import Demand, Failure, FailureKind
+from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind, Method, RejectCause, StatusFlags
 from mpca.schemas.vehicle import load_vehicle
-from mpca.service.monitor import FallbackChain, StepMonitor
+from mpca.service.monitor import STALE_PERIODS, FallbackChain, StepMonitor
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
+LOCK = Failure(surface=2, kind=FailureKind.LOCKED, position_rad=np.radians(-1.5))
+
+
+class StepClock:
+    """The monitor's clock, moved by the test: each demand arrives one period after the last."""
+
+    def __init__(self):
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+    def tick(self) -> float:
+        self.now_s += SAMPLE_PERIOD_S
+        return self.now_s
+
+    def pause(self, periods: int) -> None:
+        self.now_s += periods * SAMPLE_PERIOD_S
+
+
+def monitor_with_clock() -> StepMonitor:
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE), clock=StepClock())
+    monitor.warm_up()
+    return monitor
 
 
 def demands(n: int = 40):
@@ -18,14 +43,16 @@ def demands(n: int = 40):
         yield Demand(y_des=y, effectiveness=G, preview=np.tile(y, (10, 1)), sequence=k)
 
 
-def fly(monitor: StepMonitor, run_id: int) -> np.ndarray:
-    return np.array([monitor.step(d, run_id, d.sequence, arrival_s=monitor.clock(), lockstep=True).command_rad
-                     for d in demands()])
+def fly(monitor: StepMonitor, run_id: int, failure_mask: int = 0) -> np.ndarray:
+    """One run of 40 demands, one period apart, then a pause past STALE_PERIODS: the run is over."""
+    commands = np.array([monitor.step(d, run_id, d.sequence, arrival_s=monitor.clock.tick(), lockstep=True,
+                                      failure_mask=failure_mask).command_rad for d in demands()])
+    monitor.clock.pause(STALE_PERIODS + 1)
+    return commands
 
 
 def test_a_second_run_starts_on_a_spare_chain_and_repeats_the_first_bit_for_bit():
-    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
-    monitor.warm_up()
+    monitor = monitor_with_clock()
     first_chain = monitor.chain
     first = fly(monitor, run_id=1)
     monitor.make_spare()                           # idle time between the runs
@@ -37,22 +64,56 @@ def test_a_second_run_starts_on_a_spare_chain_and_repeats_the_first_bit_for_bit(
 
 
 def test_failures_in_force_carry_over_to_the_next_run():
-    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
-    monitor.warm_up()
-    lock = Failure(surface=2, kind=FailureKind.LOCKED, position_rad=np.radians(-1.5))
-    monitor.set_failure(lock)
+    monitor = monitor_with_clock()
+    monitor.set_failure(LOCK)
     fly(monitor, run_id=1)
     monitor.make_spare()
     second = fly(monitor, run_id=2)
     assert monitor.failure_mask == 1 << 2
-    assert np.all(np.abs(second[:, 2] - lock.position_rad) <= np.radians(0.05) + 1e-12)
+    assert np.all(np.abs(second[:, 2] - LOCK.position_rad) <= np.radians(0.05) + 1e-12)
 
 
 def test_without_a_chain_maker_a_new_run_resets_the_same_chain():
     chain = FallbackChain.default(VEHICLE)
-    monitor = StepMonitor(VEHICLE, chain)
+    monitor = StepMonitor(VEHICLE, chain, clock=StepClock())
     monitor.warm_up()
     fly(monitor, run_id=1)
     monitor.make_spare()                           # nothing to make it from
     fly(monitor, run_id=2)
     assert monitor.chain is chain
+
+
+def test_while_a_run_is_active_another_runs_demands_and_failures_are_refused_as_run_busy():
+    monitor, solo = monitor_with_clock(), monitor_with_clock()
+    expected = fly(solo, run_id=1)
+    got, steps = [], list(demands())
+    for k, d in enumerate(steps):
+        got.append(monitor.step(d, 1, d.sequence, arrival_s=monitor.clock.tick(), lockstep=True).command_rad)
+        intruder = monitor.step(d, 99, k, arrival_s=monitor.clock(), lockstep=True, new_run=True)
+        assert intruder is None and monitor.rejection[0] is RejectCause.RUN_BUSY
+        assert not monitor.report_failure(99, LOCK)
+    np.testing.assert_array_equal(np.array(got), expected)     # the active run never noticed
+    c = monitor.counters
+    assert c.rejected_by_cause[RejectCause.RUN_BUSY] == 2 * len(steps) and c.rejected == len(steps)
+    assert c.received == c.answered + c.rejected and monitor.failure_mask == 0
+    assert monitor.active_run(monitor.clock()) == 1
+    monitor.clock.pause(STALE_PERIODS + 1)        # the run has gone stale: the vehicle id is free
+    assert monitor.active_run(monitor.clock()) is None
+    assert monitor.report_failure(99, LOCK) and monitor.failure_mask == 1 << 2
+    assert monitor.step(steps[0], 99, 0, arrival_s=monitor.clock.tick(), new_run=True) is not None
+    assert monitor.active_run(monitor.clock()) == 99
+
+
+def test_a_demand_reporting_a_failure_not_in_force_is_held_and_flagged_unconfirmed():
+    monitor = monitor_with_clock()
+    steps = list(demands(3))
+    first = monitor.step(steps[0], 1, 0, arrival_s=monitor.clock.tick(), failure_mask=1 << 2)
+    assert first.flags & StatusFlags.FAILURE_UNCONFIRMED and first.method is Method.HOLD
+    np.testing.assert_array_equal(first.command_rad, VEHICLE.preferred_rad)   # nothing allocated
+    monitor.report_failure(1, LOCK)                 # the client re-sends its failure
+    second = monitor.step(steps[1], 1, 1, arrival_s=monitor.clock.tick(), failure_mask=1 << 2)
+    assert not second.flags & StatusFlags.FAILURE_UNCONFIRMED and second.method is not Method.HOLD
+    assert abs(second.command_rad[2] - LOCK.position_rad) <= np.radians(0.05) + 1e-12
+    # failures the allocator has and the client did not report (a ground station's) need no confirmation
+    third = monitor.step(steps[2], 1, 2, arrival_s=monitor.clock.tick(), failure_mask=0)
+    assert not third.flags & StatusFlags.FAILURE_UNCONFIRMED and third.flags & StatusFlags.FAILURE_ACTIVE

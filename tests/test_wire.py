@@ -132,13 +132,31 @@ def test_commands_round_trip():
 
 def test_status_round_trip():
     report = wire.StatusReport(time_usec=9, steps=2500, received=2510, answered=2500, rejected=10,
-                               rejected_by_cause=(1, 2, 3, 0, 4, 0, 0, 0), deadline_misses=1, fallbacks=3,
+                               rejected_by_cause=(1, 2, 3, 0, 4, 0, 0, 0, 6), deadline_misses=1, fallbacks=3,
                                stale_holds=2, compute_p50_us=310, compute_p99_us=900, failure_mask=0b000101,
-                               method=wire.Method.MPCA)
+                               method=wire.Method.MPCA, active_run_id=77)
     messages = wire.parse_packet(wire.encode_status(report, link_seq=300))
     assert wire.classify(messages) is wire.PacketKind.STATUS
     assert messages[0].get_seq() == 300 % 256
     assert wire.decode_status(messages[0]) == report
+    # causes from RUN_BUSY on travel in the extension, so a peer built before them still reads the first eight
+    assert list(messages[0].rejected_by_cause) == [1, 2, 3, 0, 4, 0, 0, 0]
+    assert list(messages[0].rejected_more_causes) == [6, 0, 0, 0]
+
+
+def test_the_demand_carries_the_clients_failure_mask_as_an_extension():
+    d = make_demand()
+    packet = wire.decode_demand(wire.parse_packet(bundle(d, run_id=7, sequence=1, time_usec=0,
+                                                            failure_mask=0b100)), M)
+    assert packet.failure_mask == 0b100
+    assert wire.decode_demand(wire.parse_packet(bundle(d, run_id=7, sequence=1, time_usec=0)), M).failure_mask == 0
+    # a frame that ends before the extension (a peer built before it) reads as "no failures reported"
+    old = wire.parse_packet(bundle(d, run_id=7, sequence=1, time_usec=0))
+    assert old[-1].get_msgbuf()[1] < wire.mav.MAVLink_mpca_demand_message.unpacker.size
+    rejects(RejectCause.UNKNOWN_SURFACE, wire.decode_demand,
+            wire.parse_packet(bundle(d, run_id=7, sequence=1, time_usec=0, failure_mask=1 << M)), M)
+    with pytest.raises(ValueError):
+        bundle(d, run_id=7, time_usec=0, failure_mask=256)
 
 
 def test_method_names_of_the_allocators_map_to_the_enum():

@@ -62,8 +62,14 @@ def _array_lengths(cls):
 
 def test_payload_sizes_are_the_documented_ones():
     sizes = {name: message_class(name).unpacker.size for name in MPCA_MESSAGES}
-    assert sizes == {"MPCA_EFFECTIVENESS": 125, "MPCA_ACTUATOR_STATE": 81, "MPCA_DEMAND": 150, "MPCA_FAILURE": 22,
-                     "MPCA_SURFACE_COMMANDS": 78, "MPCA_ALLOCATOR_STATUS": 110}
+    assert sizes == {"MPCA_EFFECTIVENESS": 125, "MPCA_ACTUATOR_STATE": 81, "MPCA_DEMAND": 151, "MPCA_FAILURE": 22,
+                     "MPCA_SURFACE_COMMANDS": 78, "MPCA_ALLOCATOR_STATUS": 130}
+
+
+def test_fields_added_as_extensions_keep_crc_extra():
+    """MPCA_DEMAND.failure_mask and the status's rejected_more_causes and active_run_id are MAVLink 2 extensions:
+    the CRC_EXTRA of both messages is the one peers built before them have."""
+    assert (message_class("MPCA_DEMAND").crc_extra, message_class("MPCA_ALLOCATOR_STATUS").crc_extra) == (206, 110)
 
 
 def test_message_ids_are_in_one_private_block_clear_of_every_shipped_dialect():
