@@ -141,3 +141,21 @@ def parse(data: bytes) -> list | None:
         message._crc = _CRC.unpack_from(frame, len(frame) - _CRC_LEN)[0]
         messages.append(message)
     return messages
+
+
+def spans(data: bytes):
+    """Each whole MAVLink frame of ``data`` (version 2, signed or not, or version 1), in order, up to the first
+    bytes that are not one (a tlog keeps frames only)."""
+    pos, size = 0, len(data)
+    while pos + 3 <= size:
+        if data[pos] == mav.PROTOCOL_MARKER_V2:
+            end = pos + _HEADER_LEN + data[pos + 1] + _CRC_LEN + (mav.MAVLINK_SIGNATURE_BLOCK_LEN
+                                                                  if data[pos + 2] & mav.MAVLINK_IFLAG_SIGNED else 0)
+        elif data[pos] == mav.PROTOCOL_MARKER_V1:
+            end = pos + 6 + data[pos + 1] + _CRC_LEN
+        else:
+            return
+        if end > size:
+            return
+        yield data[pos:end]
+        pos = end

@@ -50,6 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to, e.g. a router's tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--mode", choices=MODES, default="peer", help="Zenoh mode (default: %(default)s)")
+    p.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a Zenoh configuration file (JSON5: authentication, TLS, access control, ...) under the "
+                        "command line's mode and endpoints; scouting stays off (precedence: "
+                        "service/zenoh_session.py)")
     p.add_argument("--connect-timeout", type=float, default=10.0, metavar="SECONDS",
                    help="client mode: keep trying to reach the router this long (default: %(default)s)")
     p.add_argument("--method", choices=METHOD_LABELS, default="mpca",
@@ -67,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also serve MAVLink 2 on UDP, e.g. udpin:127.0.0.1:14560 (default: off)")
     p.add_argument("--mavlink-key", metavar="FILE", default=None,
                    help="MAVLink 2 signing key (64 hex digits, or a passphrase): failure commands must be signed")
+    p.add_argument("--mavlink-tlog", metavar="FILE", default=None,
+                   help="write every MAVLink frame in and out to FILE, a tlog (read it with tools/mavlogdump.py)")
     p.add_argument("--no-zenoh", action="store_true", help="serve MAVLink only (needs --mavlink)")
     p.add_argument("--rerun", metavar="MODE", default="off",
                    help="log the allocator's side (target y^r vs the preview, iterations, compute time, method) to "
@@ -114,18 +120,23 @@ def _transports(args, vehicle, chain, cleanup: contextlib.ExitStack) -> list:
     """The MAVLink endpoint (``--mavlink``) and the Zenoh transport (unless ``--no-zenoh``), Zenoh first."""
     if args.no_zenoh and args.mavlink is None:
         raise UsageError("--no-zenoh leaves nothing to serve: give --mavlink udpin:HOST:PORT")
+    if args.mavlink_tlog is not None and args.mavlink is None:
+        raise UsageError("--mavlink-tlog records the MAVLink endpoint: give --mavlink udpin:HOST:PORT")
     transports = []
     if args.mavlink is not None:
         try:
             key = None if args.mavlink_key is None else load_key(args.mavlink_key)
-            transports.append(MavlinkEndpoint(args.mavlink, vehicle, key))
+            transports.append(MavlinkEndpoint(args.mavlink, vehicle, key, tlog=args.mavlink_tlog))
         except (ValueError, OSError) as err:
             raise UsageError(str(err)) from None
     if not args.no_zenoh:
         listen = args.listen if args.listen is not None else ([] if args.mode == "client" else [DEFAULT_ENDPOINT])
         try:
             session = open_session(args.mode, listen=listen, connect=args.connect,
-                                   retry_s=args.connect_timeout if args.mode == "client" else 0.0)
+                                   retry_s=args.connect_timeout if args.mode == "client" else 0.0,
+                                   config_file=args.zenoh_config)
+        except ValueError as err:   # the config file
+            raise UsageError(str(err)) from None
         except Exception as err:   # zenoh raises its own error type for a busy port or a bad endpoint
             raise UsageError(f"cannot open the Zenoh session ({args.mode}, listen {listen}, "
                              f"connect {args.connect}): {err}") from None

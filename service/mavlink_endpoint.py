@@ -8,11 +8,18 @@ MAV_CMD_INJECT_FAILURE with param1 = FAILURE_UNIT_SYSTEM_SERVO, param2 = failure
 present position; OFF: loss of all effectiveness; OK: cleared), param3 = instance, the surface number 1..m
 in the vehicle file's order (0, "all", is refused), answered by COMMAND_ACK (ACCEPTED; DENIED for an unknown
 surface; UNSUPPORTED for another unit or type).
+A COMMAND_LONG is taken only when it is addressed to this component: target_system 0 (broadcast) or
+``wire.ALLOCATOR_SYSID``, and target_component 0 or ``wire.ALLOCATOR_COMPID``; one for another system or component
+is not ours, and gets no answer.
 Out, to the peer that sent the demand: MPCA_SURFACE_COMMANDS and HIL_ACTUATOR_CONTROLS (commands normalised
 to −1..1 by each surface's limits, vehicle order, channels beyond m zero; the LOCKSTEP flag set when the
-demand asked for lockstep). To the last peer heard: HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER, autopilot
-MAV_AUTOPILOT_INVALID: a component, not an autopilot), MPCA_ALLOCATOR_STATUS and ACTUATOR_OUTPUT_STATUS
-(the last commands, normalised as above) at 5 Hz, and the STALE holds.
+demand asked for lockstep), and the STALE holds of its run. To every peer heard from (well-formed MAVLink) within
+``PEER_TIMEOUT_S``, a ground station and a simulator at once: HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER,
+autopilot MAV_AUTOPILOT_INVALID: a component, not an autopilot), MPCA_ALLOCATOR_STATUS and ACTUATOR_OUTPUT_STATUS
+(the last commands, normalised as above) at 5 Hz.
+
+``--mavlink-tlog FILE`` writes every frame in and out to a telemetry log (pymavlink's tlog: each frame after its
+8-byte big-endian Unix time in µs), by a background thread; ``tools/mavlogdump.py FILE`` reads it with the dialect.
 
 With ``--mavlink-key FILE`` the commands that change the allocator's state (COMMAND_LONG, MPCA_FAILURE) must
 be signed with that key (MAVLink 2 signing); unsigned or badly signed ones are refused and counted. The file
@@ -23,13 +30,16 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import queue
 import socket
+import struct
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from mpca.schemas import frames
 from mpca.schemas import mavlink_mpca as mav
 from mpca.schemas import wire
 
@@ -42,6 +52,8 @@ HEARTBEAT_PERIOD_S = 1.0
 MAX_DATAGRAM = 65535
 RECEIVE_BUFFER_BYTES = 4 << 20   # room for a burst: what the kernel drops the daemon can never count
 SIGNED_IDS = (mav.MAVLINK_MSG_ID_COMMAND_LONG, mav.MAVLINK_MSG_ID_MPCA_FAILURE)  # they change the state
+PEER_TIMEOUT_S = 5.0    # a peer not heard from this long gets no more heartbeats and status (a GCS says HEARTBEAT at 1 Hz)
+MAX_PEERS = 16          # the peers kept; the one heard from longest ago makes room
 
 
 def parse_address(address: str) -> tuple[str, int]:
@@ -75,10 +87,41 @@ def normalised(command_rad: np.ndarray, lower: np.ndarray, upper: np.ndarray, ch
     return out
 
 
+def addressed_to_us(command) -> bool:
+    """Whether a COMMAND_LONG is for this component: broadcast (0) or our system, and 0 or our component."""
+    return command.target_system in (0, wire.ALLOCATOR_SYSID) and command.target_component in (0, wire.ALLOCATOR_COMPID)
+
+
+class TlogWriter:
+    """Frames to a tlog file (8-byte big-endian Unix µs, then the frame), written by its own thread so that the
+    step path only queues them."""
+
+    _STAMP = struct.Struct(">Q")
+
+    def __init__(self, path: str | Path):
+        self.file = open(path, "ab")
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._write, name="tlog", daemon=True)
+        self._thread.start()
+
+    def log(self, data: bytes) -> None:
+        self._queue.put((time.time(), data))
+
+    def _write(self) -> None:
+        while (item := self._queue.get()) is not None:
+            stamp = self._STAMP.pack(int(item[0] * 1e6))
+            self.file.write(b"".join(stamp + frame for frame in frames.spans(item[1])))
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=5.0)
+        self.file.close()
+
+
 class MavlinkEndpoint:
     """A transport of :class:`~mpca.service.daemon.AllocatorDaemon` on one UDP socket."""
 
-    def __init__(self, address: str, vehicle, signing_key: bytes | None = None):
+    def __init__(self, address: str, vehicle, signing_key: bytes | None = None, tlog: str | Path | None = None):
         self.host, self.port = parse_address(address)
         self.vehicle, self.signing_key = vehicle, signing_key
         self._lower, self._upper = vehicle.lower_rad, vehicle.upper_rad
@@ -91,7 +134,9 @@ class MavlinkEndpoint:
             self._verifier.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id not in SIGNED_IDS
         self._send_lock = threading.Lock()
         self._stop = threading.Event()
-        self.peer: tuple[str, int] | None = None
+        self.peers: dict[tuple[str, int], float] = {}    # who spoke MAVLink to us, and when (monotonic)
+        self.demand_peer: tuple[str, int] | None = None  # the sender of the last answered demand: STALE goes there
+        self.tlog = None if tlog is None else TlogWriter(tlog)
         self.last_command = vehicle.preferred_rad.copy()
         self.refused_unsigned = 0
         self._threads: list[threading.Thread] = []
@@ -116,6 +161,21 @@ class MavlinkEndpoint:
         for thread in self._threads:
             thread.join(timeout=2.0)
         self.sock.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    # -- peers ----------------------------------------------------------------------------------------
+    def _heard(self, peer) -> None:
+        with self._send_lock:
+            self.peers[peer] = time.monotonic()
+            if len(self.peers) > MAX_PEERS:
+                del self.peers[min(self.peers, key=self.peers.get)]
+
+    def recent_peers(self) -> list[tuple[str, int]]:
+        """The peers heard from within ``PEER_TIMEOUT_S``: they get the heartbeats and the status."""
+        now = time.monotonic()
+        with self._send_lock:
+            return [peer for peer, heard in self.peers.items() if now - heard <= PEER_TIMEOUT_S]
 
     # -- sending --------------------------------------------------------------------------------------
     def _send(self, data: bytes, peer) -> None:
@@ -126,6 +186,12 @@ class MavlinkEndpoint:
                 self.sock.sendto(data, peer)
             except OSError as err:   # a peer gone away must not stop the endpoint
                 log.debug("send to %s failed: %s", peer, err)
+        if self.tlog is not None:
+            self.tlog.log(data)
+
+    def _broadcast(self, data: bytes) -> None:
+        for peer in self.recent_peers():
+            self._send(data, peer)
 
     def _frame(self, message) -> bytes:
         with self._send_lock:
@@ -135,6 +201,7 @@ class MavlinkEndpoint:
         def reply(outcome, packet: bytes) -> None:
             """The answer on the step thread; the demand's own packet gives the lockstep flag."""
             demand_packet = self.daemon.server.last_packet
+            self.demand_peer = peer
             self.last_command = np.asarray(outcome.command_rad, dtype=float)
             controls = normalised(outcome.command_rad, self._lower, self._upper, 16)
             hil = mav.MAVLink_hil_actuator_controls_message(
@@ -143,19 +210,19 @@ class MavlinkEndpoint:
         return reply
 
     def publish_stale(self, outcome) -> None:
-        self._send(self.daemon.server.commands_packet(outcome), self.peer)
+        self._send(self.daemon.server.commands_packet(outcome), self.demand_peer)
 
     def publish_status(self, packet: bytes) -> None:
         actuators = mav.MAVLink_actuator_output_status_message(
             int(time.time() * 1e6), (1 << self.vehicle.m) - 1,
             normalised(self.last_command, self._lower, self._upper, 32))
-        self._send(packet + self._frame(actuators), self.peer)
+        self._broadcast(packet + self._frame(actuators))
 
     def _heartbeat_loop(self) -> None:
         while not self._stop.wait(HEARTBEAT_PERIOD_S):
             heartbeat = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID,
                                                       0, 0, mav.MAV_STATE_ACTIVE, 3)
-            self._send(self._frame(heartbeat), self.peer)
+            self._broadcast(self._frame(heartbeat))
 
     # -- receiving ------------------------------------------------------------------------------------
     def _receive_loop(self) -> None:
@@ -168,7 +235,8 @@ class MavlinkEndpoint:
                 if self._stop.is_set():
                     return
                 continue
-            self.peer = peer
+            if self.tlog is not None:
+                self.tlog.log(data)
             self._dispatch(data, peer, time.perf_counter())
 
     def _signature_refused(self, data: bytes) -> bool:
@@ -183,6 +251,7 @@ class MavlinkEndpoint:
     def _dispatch(self, data: bytes, peer, arrival_s: float) -> None:
         server = self.daemon.server
         if wire.is_demand_bundle(data):   # the common case, read once, straight from the bytes
+            self._heard(peer)
             self.daemon.serve_demand(data, arrival_s, self._reply_to(peer))
             return
         try:
@@ -193,23 +262,23 @@ class MavlinkEndpoint:
             self.daemon.run(lambda: server.monitor.reject(cause, is_demand=True))
             server.log.warning(f"mavlink:{cause.name}", f"datagram from {peer} rejected ({cause.name}): {err}")
             return
+        self._heard(peer)
+        commands = [m for m in messages if m.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG and addressed_to_us(m)]
         if kind == wire.PacketKind.DEMAND:   # a bundle the daemon will check and reject or answer
             self.daemon.serve_demand(data, arrival_s, self._reply_to(peer))
-        elif kind == wire.PacketKind.FAILURE or any(m.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG for m in messages):
+        elif kind == wire.PacketKind.FAILURE or commands:
             if self._signature_refused(data):
                 self.refused_unsigned += 1
                 self.daemon.run(lambda: server.monitor.reject(RejectCause.OTHER, is_demand=False))
                 server.log.warning("mavlink:unsigned", f"unsigned or badly signed command from {peer} refused")
-                for message in messages:
-                    if message.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG:
-                        self._ack(message, mav.MAV_RESULT_DENIED, peer)
+                for message in commands:
+                    self._ack(message, mav.MAV_RESULT_DENIED, peer)
                 return
             if kind == wire.PacketKind.FAILURE:
-                self.daemon.run(lambda: (server.failure(data), self._send(server.status_packet(), peer)))
-            for message in messages:
-                if message.get_msgId() == mav.MAVLINK_MSG_ID_COMMAND_LONG:
-                    self.daemon.run(lambda: self._command(message, peer))
-        # other standard messages (a ground tool's HEARTBEAT, say) are heard and ignored
+                self.daemon.run(lambda: (server.failure(data), self._broadcast(server.status_packet())))
+            for message in commands:
+                self.daemon.run(lambda: self._command(message, peer))
+        # other standard messages (a ground tool's HEARTBEAT, commands for other components) are heard and ignored
 
     def _ack(self, command, result: int, peer) -> None:
         ack = mav.MAVLink_command_ack_message(command.command, result, 0, 0, command.get_srcSystem(),

@@ -160,7 +160,11 @@ class StepMonitor:
         return True
 
     def set_failure(self, failure: Failure) -> None:
-        """A failure report (already validated against the vehicle): every stage reconfigures."""
+        """A failure report (already validated against the vehicle): every stage reconfigures. A report of what is
+        already in force changes nothing (a client re-sends its failures whenever it doubts they are in force)."""
+        if self.failures.get(failure.surface) == failure or (failure.kind == FailureKind.NONE
+                                                             and failure.surface not in self.failures):
+            return
         for stage in self.chain.stages:
             stage.method.set_failure(failure)
         if failure.kind == FailureKind.NONE:

@@ -3,27 +3,65 @@
 Zenoh's defaults listen on every interface and scout by multicast; here multicast and gossip scouting are
 always off and every endpoint is given explicitly (loopback by default), for the daemon, the simulator,
 the tests and the demo alike.
+
+A Zenoh configuration file (``--zenoh-config FILE``, JSON5, Zenoh's own format: authentication, TLS, access
+control, ...) is the base of a session's configuration. Precedence, highest first:
+
+1. always: multicast and gossip scouting off;
+2. the command line: the mode and the endpoints (a file's ``listen``/``connect`` endpoints are replaced: every
+   endpoint is explicit on the command line, ``tcp/127.0.0.1:7447`` by default; ``tls/...`` endpoints go there);
+3. the file;
+4. this project's reliability defaults, :data:`PROJECT_DEFAULTS` (where the file leaves Zenoh's default): reconnect
+   within 50-250 ms of a peer coming back, so that a restarted allocator is seen within a step or so of serving
+   (Zenoh's own back-off, 1 s doubling to 4 s, made a 4 s outage a 7 s hold), and a 3 s link lease, as long as
+   a MAVLink client waits for heartbeats;
+5. Zenoh's defaults.
 """
 from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 RETRY_INTERVAL_S = 0.05   # between attempts to reach a router that is not listening yet
 MODES = ("peer", "client", "router")
+RECONNECT = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 1.5}
+PROJECT_DEFAULTS = {
+    "connect/retry": RECONNECT,        # how soon a lost peer (a restarted allocator, a router) is tried again
+    "transport/link/tx/lease": 3000,   # ms without traffic before a silent peer is given up (keep-alives at 1/4)
+}
 
 
-def session_config(mode: str = "peer", listen: list[str] | tuple = (), connect: list[str] | tuple = ()) -> zenoh.Config:
-    """A Zenoh config with scouting off and only the given endpoints (e.g. ``tcp/127.0.0.1:7447``)."""
+def _base_config(config_file: str | Path | None) -> zenoh.Config:
+    """The file's configuration (Zenoh's defaults without one), with :data:`PROJECT_DEFAULTS` where it keeps
+    Zenoh's default; ValueError naming the file when Zenoh cannot read it."""
+    if config_file is None:
+        config = zenoh.Config()
+    else:
+        try:
+            config = zenoh.Config.from_file(str(config_file))
+        except Exception as err:   # zenoh raises its own error type for a missing or malformed file
+            raise ValueError(f"Zenoh config {config_file}: {err}") from None
+    pristine = zenoh.Config()
+    for key, value in PROJECT_DEFAULTS.items():
+        if config.get_json(key) == pristine.get_json(key):
+            config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def session_config(mode: str = "peer", listen: list[str] | tuple = (), connect: list[str] | tuple = (),
+                   config_file: str | Path | None = None) -> zenoh.Config:
+    """A Zenoh config with scouting off and only the given endpoints (e.g. ``tcp/127.0.0.1:7447``), on top of
+    ``config_file`` (see the module docstring for the precedence)."""
     if mode not in MODES:
         raise ValueError(f"unknown Zenoh mode {mode!r}; expected one of {MODES}")
     for endpoint in (*listen, *connect):
         if not isinstance(endpoint, str) or "/" not in endpoint:
             raise ValueError(f"Zenoh endpoint {endpoint!r}: expected e.g. {DEFAULT_ENDPOINT!r}")
-    config = zenoh.Config()
+    config = _base_config(config_file)
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/gossip/enabled", "false")
@@ -32,13 +70,15 @@ def session_config(mode: str = "peer", listen: list[str] | tuple = (), connect: 
     return config
 
 
-def open_session(mode: str = "peer", listen=(), connect=(), retry_s: float = 0.0) -> zenoh.Session:
+def open_session(mode: str = "peer", listen=(), connect=(), retry_s: float = 0.0,
+                 config_file: str | Path | None = None) -> zenoh.Session:
     """Open a session with :func:`session_config`. A client fails at once when its router is not up yet:
     ``retry_s`` > 0 keeps trying (every 50 ms) until then, and raises the last error after."""
+    session_config(mode, listen, connect, config_file)   # a bad setting or file fails here, at once
     deadline = time.monotonic() + retry_s
     while True:
         try:
-            return zenoh.open(session_config(mode, listen, connect))
+            return zenoh.open(session_config(mode, listen, connect, config_file))
         except zenoh.ZError:
             if time.monotonic() >= deadline:
                 raise

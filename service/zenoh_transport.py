@@ -1,6 +1,7 @@
 """The daemon on Zenoh (``docs/design.md`` §5): ``mpca/<id>/{demand,failure}`` in, ``mpca/<id>/{surfaces,status}``
 out, the liveliness token ``mpca/<id>/alive/allocator`` (declared last: ready to serve) and the queryable
-``mpca/<id>/config`` (the loaded vehicle and settings as JSON). Sessions come from ``zenoh_session``.
+``mpca/<id>/config`` (the loaded vehicle and settings as JSON, and ``serving_since_unix_s``, the wall-clock time the
+token was declared). Sessions come from ``zenoh_session``.
 """
 from __future__ import annotations
 
@@ -35,6 +36,8 @@ class ZenohTransport:
             self._surfaces, self._status,
         ]
         self._declared.append(s.liveliness().declare_token(keys.alive_allocator(vid)))
+        # when it began to serve (wall clock), in the config document: clients measure their resumption from it
+        self.config_json["serving_since_unix_s"] = time.time()
 
     def stop(self) -> None:
         for entity in reversed(self._declared):

@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh endpoint of the allocator (or a router) to connect to (default: %(default)s)")
     z.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                    help="this session's Zenoh mode (default: %(default)s)")
+    z.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
+                   help="a Zenoh configuration file (JSON5: credentials, TLS certificates, ...) under --connect and "
+                        "--zenoh-mode; scouting stays off (precedence: service/zenoh_session.py)")
     z.add_argument("--id", default="x40a", help="vehicle id of the allocator's key expressions (default: %(default)s)")
     z.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                    help="lockstep: wait for each command (deterministic, faster than real time); realtime: "
@@ -201,7 +204,10 @@ def _connect(args, base, scenario, cleanup: contextlib.ExitStack):
         from mpca.service.zenoh_session import open_session
         from mpca.sim_client.zenoh_link import ZenohLink
         try:
-            session = open_session(args.zenoh_mode, connect=[args.connect], retry_s=args.wait_allocator)
+            session = open_session(args.zenoh_mode, connect=[args.connect], retry_s=args.wait_allocator,
+                                   config_file=args.zenoh_config)
+        except ValueError as err:   # the config file
+            raise UsageError(str(err)) from None
         except Exception as err:   # zenoh's own error type: a bad endpoint
             raise UsageError(f"cannot open a Zenoh session to {args.connect}: {err}") from None
         cleanup.callback(session.close)
@@ -219,6 +225,11 @@ def _connect(args, base, scenario, cleanup: contextlib.ExitStack):
     cleanup.callback(link.close)
     if not link.wait_for_allocator(args.wait_allocator):
         raise UsageError(f"no allocator {where} after {args.wait_allocator:g} s (start one: {hint})")
+    if not link.wait_until_free(args.wait_allocator):
+        other = link.busy_with()
+        raise UsageError(f"no status from the allocator {where} within {args.wait_allocator:g} s" if other is None else
+                         f"allocator {where} is flying another run (run id {other}) and did not become free within "
+                         f"{args.wait_allocator:g} s: one run owns a vehicle id at a time")
     mismatch = link.model_mismatch() if args.allocator == "zenoh" else None
     if mismatch is not None:
         groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}

@@ -8,7 +8,7 @@ import time
 import numpy as np
 
 from mpca.schemas import wire
-from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Demand, Failure
+from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Demand, Failure, FailureKind
 from mpca.service.monitor import FallbackChain, StepMonitor
 from mpca.service.packets import PacketServer
 
@@ -19,14 +19,18 @@ class WireLink:
         self.vehicle, self.run_id, self.sequence = vehicle, run_id, -1
         self.server = PacketServer(StepMonitor(vehicle, lambda: FallbackChain.default(vehicle, method), budget_s))
         self.server.monitor.warm_up()   # as the daemon does before it serves
+        self.failure_mask = 0           # the failures reported, sent with every demand as a transport link does
 
     def set_failure(self, failure: Failure) -> None:
+        bit = 1 << failure.surface
+        self.failure_mask = self.failure_mask & ~bit if failure.kind == FailureKind.NONE else self.failure_mask | bit
         self.server.failure(wire.encode_failure(failure, run_id=self.run_id, time_usec=0))
 
     def step(self, demand: Demand) -> AllocationResult:
         self.sequence += 1
         packet = wire.encode_demand(demand, run_id=self.run_id, sequence=self.sequence,
-                                    time_usec=round(self.sequence * SAMPLE_PERIOD_S * 1e6), new_run=self.sequence == 0, lockstep=True)
+                                    time_usec=round(self.sequence * SAMPLE_PERIOD_S * 1e6), new_run=self.sequence == 0, lockstep=True,
+                                    failure_mask=self.failure_mask)
         outcome = self.server.demand(packet, time.perf_counter())
         report = wire.decode_commands(wire.parse_packet(self.server.commands_packet(outcome))[0])
         return report.to_result(self.vehicle.m)
