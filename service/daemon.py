@@ -138,8 +138,10 @@ class AllocatorDaemon:
                 self.monitor.make_spare()
 
     def _hold_if_stale(self, now: float) -> bool:
-        """Publish the STALE hold when it is due; True the first time (the run just went stale)."""
-        if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s:
+        """Publish the STALE hold when it is due; True the first time (the run just went stale: the monitor's
+        ``active_run``, which does not count the time spent refusing other runs' demands)."""
+        if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s or \
+                self.monitor.active_run(now) is not None:
             return False
         if self._stale_published_s is not None and now - self._stale_published_s < 0.999 * self.period_s:
             return False

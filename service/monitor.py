@@ -125,6 +125,7 @@ class StepMonitor:
         self.rejection: tuple[RejectCause, str] | None = None   # why the last refused demand was refused
         self.stale_after_s = STALE_PERIODS * SAMPLE_PERIOD_S    # a run without a demand this long is no longer active
         self.last_answered_s: float | None = None                # arrival of the active run's last answered demand
+        self.refusing_s = 0.0   # time spent since then refusing other runs' demands: it does not age the active run
 
     @property
     def primary_method(self) -> Method:
@@ -139,10 +140,12 @@ class StepMonitor:
             self.counters.rejected += 1
 
     def active_run(self, now_s: float) -> int | None:
-        """The run that owns the vehicle id at ``now_s``: the last one answered, unless it has gone stale."""
-        if self.run_id is None or self.last_answered_s is None or now_s - self.last_answered_s > self.stale_after_s:
+        """The run that owns the vehicle id at ``now_s``: the last one answered, unless it has gone stale, i.e. none
+        of its demands came for ``stale_after_s``, not counting the time spent refusing other runs' demands (a
+        flood delays the active run's own demands behind it: that must not hand the vehicle id to the flood)."""
+        if self.run_id is None or self.last_answered_s is None:
             return None
-        return self.run_id
+        return None if now_s - self.last_answered_s - self.refusing_s > self.stale_after_s else self.run_id
 
     def refuses_run(self, run_id: int, now_s: float) -> bool:
         """Whether an input of ``run_id`` must be refused as RUN_BUSY: another run is active."""
@@ -224,7 +227,7 @@ class StepMonitor:
         elif self.last_sequence is not None and sequence <= self.last_sequence:
             return self._refuse(RejectCause.SEQUENCE_BACKWARDS, f"sequence {sequence} after {self.last_sequence}")
         self.counters.received += 1
-        self.last_sequence, self.last_answered_s = sequence, arrival_s
+        self.last_sequence, self.last_answered_s, self.refusing_s = sequence, arrival_s, 0.0
         if failure_mask & ~self.failure_mask:
             result, method, flags = self._hold(demand), Method.HOLD, StatusFlags.FAILURE_UNCONFIRMED
         else:
@@ -281,7 +284,7 @@ class StepMonitor:
         """Warm the chain (:meth:`_warm`) and start with a clean slate: the first real demand finds the code paths,
         caches and libraries warm (the first ever step costs ~5 ms more) and the solvers set up."""
         self._warm(self.chain)
-        self.run_id, self.last_sequence, self._fresh, self.last_answered_s = None, None, True, None
+        self.run_id, self.last_sequence, self._fresh, self.last_answered_s, self.refusing_s = None, None, True, None, 0.0
         self.counters = Counters()
 
     def _warm(self, chain: FallbackChain) -> None:

@@ -83,6 +83,7 @@ class PacketServer:
 
     def demand(self, data: bytes, arrival_s: float):
         """Parse, check and allocate one demand packet; None when it is rejected (counted and logged)."""
+        entered = time.perf_counter()
         try:
             packet = wire.decode_demand_packet(data, self.m)
         except wire.WireError as err:
@@ -98,6 +99,8 @@ class PacketServer:
         if outcome is None:
             cause, reason = self.monitor.rejection
             self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {reason}")
+            if cause == RejectCause.RUN_BUSY:
+                self.monitor.refusing_s += time.perf_counter() - entered
             return None
         if packet.demand.actuator_state is not None:   # measured by the run that owns the vehicle id
             self.last_position = packet.demand.actuator_state[:self.m].copy()

@@ -181,6 +181,8 @@ class TransportLink:
         else:
             self._failures[failure.surface] = failure
             self._expected_mask |= bit
+            if failure.kind == FailureKind.LOCKED:   # a command held before any answer keeps it where it is stuck
+                self.last_command[failure.surface] = failure.position_rad
         with self._reply:
             self._send_failures([failure])
             if self.clock == "lockstep":
@@ -269,8 +271,9 @@ class TransportLink:
         self.stats.deadline_misses += bool(report.status_flags & wire.StatusFlags.DEADLINE_MISS)
         result = report.to_result(self.vehicle.m)
         self.last_command = result.command_rad.copy()
-        if self.stats.outages and self.stats.outages[-1].resumed_unix_s is None:
-            self.stats.outages[-1].resumed_unix_s = time.time()
+        outage = self.stats.outages[-1] if self.stats.outages else None
+        if outage is not None and outage.back_unix_s is not None and outage.resumed_unix_s is None:
+            outage.resumed_unix_s = time.time()   # the first command used since the allocator came back
         return result
 
     def _await_command(self, packet: bytes, deadline: float):

@@ -33,9 +33,9 @@ def actuators(vehicle) -> str:
 class Client:
     """A peer session on the allocator's endpoint that records what the allocator publishes."""
 
-    def __init__(self, endpoint: str, vehicle_id: str):
-        self.session = open_session("peer", connect=[endpoint])
-        self.vehicle_id = vehicle_id
+    def __init__(self, endpoint: str, vehicle_id: str, config_file=None):
+        self.session = open_session("peer", connect=[endpoint], config_file=config_file)
+        self.endpoint, self.vehicle_id = endpoint, vehicle_id
         self.commands: queue.Queue = queue.Queue()
         self.statuses: list = []
         self.alive = threading.Event()
