@@ -1,10 +1,15 @@
 """The MAVLink 2 endpoint over real UDP on 127.0.0.1: lockstep equals in-process, a common-dialect-only
-client sees heartbeats and HIL_ACTUATOR_CONTROLS and injects and clears servo failures, malformed datagrams and a
-bounded flood are counted, signing refuses unsigned failure commands."""
+client sees heartbeats and HIL_ACTUATOR_CONTROLS and injects and clears servo failures, a command for another
+system or component is ignored, a ground station keeps its heartbeats while a simulator flies, malformed datagrams
+and a bounded flood are counted, signing refuses unsigned failure commands, and a tlog of the traffic reads by name
+with tools/mavlogdump.py."""
 from __future__ import annotations
 
 import hashlib
 import socket
+import subprocess
+import sys
+import threading
 import time
 
 import numpy as np
@@ -18,7 +23,7 @@ from mpca.sim_client.loop import run, scenario_vehicle
 from mpca.sim_client.mavlink_link import MavlinkLink
 from mpca.sim_client.scenarios import get_scenario
 from mpca.sim_client.wire_link import WireLink
-from tests.conftest import free_port, wait_until
+from tests.conftest import ROOT, free_port, wait_until
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
@@ -84,12 +89,32 @@ class CommonClient:
         assert wait_until(found, timeout_s), f"no {kind}; seen {sorted({m.get_type() for m in self.seen})}"
         return found()[-1]
 
-    def inject(self, instance: int, failure_type: int, unit: int = common.FAILURE_UNIT_SYSTEM_SERVO) -> int:
+    def inject(self, instance: int, failure_type: int, unit: int = common.FAILURE_UNIT_SYSTEM_SERVO,
+               target: tuple[int, int] = (1, 1), answered: bool = True) -> int | None:
+        """MAV_CMD_INJECT_FAILURE to ``target`` (system, component); its ACK's result (``answered``), or None after
+        a command the allocator must answer (an unsupported one, to the allocator) has been answered first."""
         self.seen.clear()
-        message = self.writer.command_long_encode(1, 1, common.MAV_CMD_INJECT_FAILURE, 0, unit, failure_type,
+        message = self.writer.command_long_encode(*target, common.MAV_CMD_INJECT_FAILURE, 0, unit, failure_type,
                                                   instance, 0, 0, 0, 0)
         self.send(message.pack(self.writer))
-        return self.wait_for("COMMAND_ACK", lambda m: m.command == common.MAV_CMD_INJECT_FAILURE).result
+        if answered:
+            return self.wait_for("COMMAND_ACK", lambda m: m.command == common.MAV_CMD_INJECT_FAILURE).result
+        probe = self.writer.command_long_encode(1, 1, common.MAV_CMD_DO_SET_MODE, 0, 0, 0, 0, 0, 0, 0, 0)
+        self.send(probe.pack(self.writer))   # the same socket and receiving thread: answered after the first
+        assert self.wait_for("COMMAND_ACK", lambda m: m.command == common.MAV_CMD_DO_SET_MODE).result == \
+            common.MAV_RESULT_UNSUPPORTED
+        acks = [m for m in self.seen if m.get_type() == "COMMAND_ACK" and m.command == common.MAV_CMD_INJECT_FAILURE]
+        return acks[-1].result if acks else None
+
+    def status(self, after_s: float = 0.0):
+        """The allocator's next MPCA_ALLOCATOR_STATUS published after Unix time ``after_s`` (not in common.xml:
+        decoded from its frame with our dialect)."""
+        def statuses():
+            self.pump()
+            return [s for s in (wire.decode_status(wire.parse_packet(bytes(m.get_msgbuf()))[0]) for m in self.seen
+                                if m.get_type() == "UNKNOWN_53005") if s.time_usec > after_s * 1e6]
+        assert wait_until(statuses, 5.0), "no status"
+        return statuses()[-1]
 
 
 def test_lockstep_over_mavlink_gives_the_in_process_numbers(allocator_processes):
@@ -196,3 +221,95 @@ def test_with_signing_an_unsigned_failure_command_is_refused(allocator_processes
     assert signed.inject(3, common.FAILURE_TYPE_STUCK) == common.MAV_RESULT_ACCEPTED
     signed.demand(1)   # demands need no signature
     assert signed.wait_for("HIL_ACTUATOR_CONTROLS", lambda m: m.time_usec == 20_000)
+
+
+def test_a_command_for_another_system_or_component_is_ignored(allocator_processes):
+    port = start(allocator_processes)
+    client = CommonClient(port)
+    client.connect()
+    client.demand(0, new_run=True)
+    for target in ((42, 42), (1, 42), (42, 1)):   # another system, another component of ours, ...
+        assert client.inject(3, common.FAILURE_TYPE_STUCK, target=target, answered=False) is None, target
+    assert client.status(after_s=time.time()).failure_mask == 0
+    assert client.inject(3, common.FAILURE_TYPE_STUCK, target=(0, 0)) == common.MAV_RESULT_ACCEPTED   # broadcast
+    assert client.status(after_s=time.time()).failure_mask == 1 << 2
+    assert client.inject(3, common.FAILURE_TYPE_OK, target=(1, 0)) == common.MAV_RESULT_ACCEPTED   # our system
+    assert client.status(after_s=time.time()).failure_mask == 0
+
+
+class GroundStation(CommonClient):
+    """A ground station as MAVProxy is one: HEARTBEAT at 1 Hz from its own socket, listening all the while."""
+
+    def __init__(self, port: int):
+        super().__init__(port, sysid=255)
+        self.heartbeats: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        hello = self.writer.heartbeat_encode(common.MAV_TYPE_GCS, common.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        next_hello = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() >= next_hello:
+                self.send(hello.pack(self.writer))
+                next_hello = time.monotonic() + 1.0
+            count = len(self.seen)
+            self.pump(0.05)
+            self.heartbeats += [time.monotonic() for m in self.seen[count:] if m.get_type() == "HEARTBEAT"]
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+
+
+def test_a_ground_station_keeps_its_heartbeats_while_a_mavlink_simulator_flies(allocator_processes):
+    scenario = get_scenario("T1-1")
+    vehicle = scenario_vehicle(scenario)
+    groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
+    port = start(allocator_processes, "--actuators",
+                 f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}")
+    link = MavlinkLink(vehicle, f"udpout:127.0.0.1:{port}", clock="realtime")
+    try:
+        with GroundStation(port) as gcs:
+            assert link.wait_for_allocator(15.0)
+            assert wait_until(lambda: gcs.heartbeats, 5.0)
+            flown = run(scenario, link, vehicle=vehicle, duration_s=10.0)
+            flown_until = time.monotonic()
+        statuses = [m for m in gcs.seen if m.get_type() == "UNKNOWN_53005"]
+    finally:
+        link.close()
+    beats = np.array([b for b in gcs.heartbeats if b <= flown_until])
+    gaps = np.diff(beats)
+    print(f"ground station: {len(beats)} heartbeats, largest gap {gaps.max():.2f} s; simulator: "
+          f"{link.stats.deadline_misses} deadline misses, {link.stats.late} late")
+    assert len(beats) >= 10 and gaps.max() <= 2.0           # 1 Hz all through the flight
+    assert statuses                                          # and the status at 5 Hz
+    assert link.stats.deadline_misses == 0 and link.stats.allocator_losses == 0 and link.stats.held_allocator_away == 0
+    assert flown.metrics.steps == 500 and not flown.metrics.unstable
+
+
+def test_the_traffic_written_to_a_tlog_reads_by_name_with_mavlogdump(allocator_processes, tmp_path):
+    tlog = tmp_path / "allocator.tlog"
+    port = free_port()
+    process = allocator_processes("--no-zenoh", "--mavlink", f"udpin:127.0.0.1:{port}", "--mavlink-tlog", str(tlog))
+    client = CommonClient(port)
+    client.connect()
+    for k in range(3):
+        client.demand(k, new_run=k == 0)
+        client.wait_for("HIL_ACTUATOR_CONTROLS", lambda m, k=k: m.time_usec == k * 20_000)
+    client.status()
+    process.stop()   # the tlog is complete once the endpoint has stopped
+    dump = subprocess.run([sys.executable, str(ROOT / "tools" / "mavlogdump.py"), str(tlog)], capture_output=True,
+                          text=True, timeout=60, cwd=ROOT)
+    assert dump.returncode == 0, dump.stderr
+    types = {line.split()[2] for line in dump.stdout.splitlines() if line.count(" ") >= 2}
+    assert {"MPCA_EFFECTIVENESS", "MPCA_DEMAND", "MPCA_SURFACE_COMMANDS", "MPCA_ALLOCATOR_STATUS", "HEARTBEAT",
+            "HIL_ACTUATOR_CONTROLS", "ACTUATOR_OUTPUT_STATUS"} <= types, types
+    assert not {t for t in types if t.startswith(("UNKNOWN", "BAD_DATA"))}, types
+    plain = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", str(tlog)], capture_output=True,
+                           text=True, timeout=60, cwd=ROOT)
+    assert "UNKNOWN_53004" in plain.stdout   # what pymavlink's own dialects make of it: hence the wrapper

@@ -117,3 +117,18 @@ def test_a_demand_reporting_a_failure_not_in_force_is_held_and_flagged_unconfirm
     # failures the allocator has and the client did not report (a ground station's) need no confirmation
     third = monitor.step(steps[2], 1, 2, arrival_s=monitor.clock.tick(), failure_mask=0)
     assert not third.flags & StatusFlags.FAILURE_UNCONFIRMED and third.flags & StatusFlags.FAILURE_ACTIVE
+
+
+def test_time_spent_refusing_other_runs_does_not_age_the_active_run():
+    """A flood delays the active run's own demands behind it: the vehicle id must not go to the flood for that."""
+    monitor = monitor_with_clock()
+    steps = list(demands(2))
+    monitor.step(steps[0], 1, 0, arrival_s=monitor.clock.tick())
+    monitor.clock.pause(STALE_PERIODS + 1)
+    monitor.refusing_s = (STALE_PERIODS + 1) * SAMPLE_PERIOD_S   # all that time went on refusing another run
+    assert monitor.active_run(monitor.clock()) == 1
+    assert monitor.step(steps[0], 99, 0, arrival_s=monitor.clock(), new_run=True) is None
+    monitor.refusing_s = 0.0                                        # had it been idle, the run would be over
+    assert monitor.active_run(monitor.clock()) is None
+    assert monitor.step(steps[1], 1, 1, arrival_s=monitor.clock.tick()) is not None   # the run itself may go on
+    assert monitor.refusing_s == 0.0 and monitor.active_run(monitor.clock()) == 1
