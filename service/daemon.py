@@ -1,11 +1,9 @@
-"""The allocator daemon (``docs/design.md`` §5-§7): one step thread around a
-:class:`~mpca.service.packets.PacketServer`, behind any number of transports (``zenoh_transport``,
-``mavlink_endpoint``).
+"""The allocator daemon (``docs/design.md`` §5-§7): a :class:`~mpca.service.packets.PacketServer` behind any number
+of transports (``zenoh_transport``, ``mavlink_endpoint``).
 
-Transports' callbacks only queue the bytes with their arrival time; the step thread parses, allocates and
-replies, so the solvers never run on a transport's threads, and the collector runs only while that thread idles.
-A status goes to every transport at 5 Hz; with no demand for 5 periods the last command is held and published
-flagged STALE each period.
+A transport's receiving thread runs the step itself (:meth:`AllocatorDaemon.serve_demand`) under one lock that also
+orders failure reports and commands; a watchdog thread publishes the status to every transport at 5 Hz and, when
+the active run's demands stop for 5 periods, holds the last command and publishes it flagged STALE each period.
 """
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ from .transport_link import TransportLink
 from mpca.schemas.contract import SAMPLE_PERIOD_S
 
 HEARTBEAT_LOSS_S = 3.0      # three missed heartbeats: the allocator is taken for gone
-HELLO_PERIOD_S = 0.5        # our own HEARTBEAT until the allocator has heard us (it answers the last peer)
+HELLO_PERIOD_S = 0.5        # our own HEARTBEAT until the allocator has heard us (it sends to the peers it hears)
 
 
 def parse_target(address: str) -> tuple[str, int]:

@@ -117,13 +117,19 @@ class CommonClient:
         return statuses()[-1]
 
 
-def test_lockstep_over_mavlink_gives_the_in_process_numbers(allocator_processes):
+def simulator_link(allocator_processes, clock: str):
+    """T1-1, an allocator with its actuators on MAVLink only, and a simulator link to it: (scenario, vehicle, port,
+    link)."""
     scenario = get_scenario("T1-1")
     vehicle = scenario_vehicle(scenario)
     groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
     port = start(allocator_processes, "--actuators",
                  f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}")
-    link = MavlinkLink(vehicle, f"udpout:127.0.0.1:{port}", clock="lockstep")
+    return scenario, vehicle, port, MavlinkLink(vehicle, f"udpout:127.0.0.1:{port}", clock=clock)
+
+
+def test_lockstep_over_mavlink_gives_the_in_process_numbers(allocator_processes):
+    scenario, vehicle, _, link = simulator_link(allocator_processes, "lockstep")
     try:
         assert link.wait_for_allocator(15.0)
         over_mavlink = run(scenario, link, vehicle=vehicle)
@@ -267,12 +273,7 @@ class GroundStation(CommonClient):
 
 
 def test_a_ground_station_keeps_its_heartbeats_while_a_mavlink_simulator_flies(allocator_processes):
-    scenario = get_scenario("T1-1")
-    vehicle = scenario_vehicle(scenario)
-    groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
-    port = start(allocator_processes, "--actuators",
-                 f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}")
-    link = MavlinkLink(vehicle, f"udpout:127.0.0.1:{port}", clock="realtime")
+    scenario, vehicle, port, link = simulator_link(allocator_processes, "realtime")
     try:
         with GroundStation(port) as gcs:
             assert link.wait_for_allocator(15.0)
