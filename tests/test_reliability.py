@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common
 from mpca.schemas import keys, wire
 from mpca.schemas.contract import LOCK_HALF_BAND_RAD, SAMPLE_PERIOD_S, Demand
 from mpca.service.zenoh_session import MUST_ARRIVE, open_session
+from mpca.sim_client import cli as sim_cli
 from mpca.sim_client.loop import run, scenario_vehicle
 from mpca.sim_client.scenarios import get_scenario
 from mpca.sim_client.wire_link import WireLink
@@ -257,6 +258,10 @@ def test_only_the_authenticated_simulator_may_steer_the_allocator(allocator_proc
         assert all(c.run_id == link.run_id for c in list(watcher.commands.queue))   # nothing answered run 4242
         assert not any(o.alive.is_set() for o in outsiders)   # they never got a session with the allocator
         link.close()
+        cli = ["--scenario", "T1-1", "--allocator", "zenoh", "--connect", endpoint, "--id", "guarded",
+               "--duration", "0.5", "--no-progress", "--wait-allocator", "5"]
+        assert sim_cli.main(cli + ["--zenoh-config", str(files["sim"])]) == 0     # the command, as the README has it
+        assert sim_cli.main(cli) == 2                                               # no credentials: no allocator
     finally:
         for c in (watcher, *outsiders):
             c.close()
