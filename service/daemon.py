@@ -1,11 +1,9 @@
-"""The allocator daemon (``docs/design.md`` §5-§7): one step thread around a
-:class:`~mpca.service.packets.PacketServer`, behind any number of transports (``zenoh_transport``,
-``mavlink_endpoint``).
+"""The allocator daemon (``docs/design.md`` §5-§7): a :class:`~mpca.service.packets.PacketServer` behind any number
+of transports (``zenoh_transport``, ``mavlink_endpoint``).
 
-Transports' callbacks only queue the bytes with their arrival time; the step thread parses, allocates and
-replies, so the solvers never run on a transport's threads, and the collector runs only while that thread idles.
-A status goes to every transport at 5 Hz; with no demand for 5 periods the last command is held and published
-flagged STALE each period.
+A transport's receiving thread runs the step itself (:meth:`AllocatorDaemon.serve_demand`) under one lock that also
+orders failure reports and commands; a watchdog thread publishes the status to every transport at 5 Hz and, when
+the active run's demands stop for 5 periods, holds the last command and publishes it flagged STALE each period.
 """
 from __future__ import annotations
 
@@ -60,10 +58,10 @@ class AllocatorDaemon:
         """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
         is rejected), timing each stage."""
         with self._lock:
-            self.last_demand_s, self._stale_published_s = arrival_s, None
             server = self.server
             outcome = server.demand(data, arrival_s)
-            if outcome is not None:
+            if outcome is not None:   # only the run that owns the vehicle id keeps it from going stale
+                self.last_demand_s, self._stale_published_s = arrival_s, None
                 answered = time.perf_counter()
                 packet = server.commands_packet(outcome)
                 encoded = time.perf_counter()
@@ -138,8 +136,10 @@ class AllocatorDaemon:
                 self.monitor.make_spare()
 
     def _hold_if_stale(self, now: float) -> bool:
-        """Publish the STALE hold when it is due; True the first time (the run just went stale)."""
-        if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s:
+        """Publish the STALE hold when it is due; True the first time (the run just went stale: the monitor's
+        ``active_run``, which does not count the time spent refusing other runs' demands)."""
+        if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s or \
+                self.monitor.active_run(now) is not None:
             return False
         if self._stale_published_s is not None and now - self._stale_published_s < 0.999 * self.period_s:
             return False
