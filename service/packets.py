@@ -145,5 +145,6 @@ class PacketServer:
             time_usec=int(time.time() * 1e6), steps=c.steps, received=c.received, answered=c.answered,
             rejected=c.rejected, rejected_by_cause=tuple(c.rejected_by_cause), deadline_misses=c.deadline_misses,
             fallbacks=c.fallbacks, stale_holds=c.stale_holds, compute_p50_us=p50, compute_p99_us=p99,
+            stage_p50_us=self.stages.percentiles_us(50), stage_p99_us=self.stages.percentiles_us(99),
             failure_mask=self.monitor.failure_mask, method=int(self.monitor.primary_method),
             active_run_id=self.monitor.active_run(self.monitor.clock()) or 0))

@@ -132,3 +132,21 @@ def test_time_spent_refusing_other_runs_does_not_age_the_active_run():
     assert monitor.active_run(monitor.clock()) is None
     assert monitor.step(steps[1], 1, 1, arrival_s=monitor.clock.tick()) is not None   # the run itself may go on
     assert monitor.refusing_s == 0.0 and monitor.active_run(monitor.clock()) == 1
+
+
+def test_the_status_carries_where_the_time_of_the_steps_went():
+    from mpca.schemas import wire
+    from mpca.service.daemon import AllocatorDaemon
+
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    daemon = AllocatorDaemon(monitor)
+    monitor.warm_up()
+    answers = []
+    for d in demands(10):
+        packet = wire.encode_demand(d, run_id=5, time_usec=20_000 * d.sequence, lockstep=True)
+        daemon.serve_demand(packet, monitor.clock(), lambda outcome, data: answers.append(data))
+    assert len(answers) == 10 and len(daemon.server.stages.samples) == 10
+    status = wire.decode_status(wire.parse_packet(daemon.server.status_packet())[0])
+    assert len(status.stage_p50_us) == len(wire.STAGES) and status.stage_p50_us[1] > 0   # allocating takes time
+    assert all(p99 >= p50 for p50, p99 in zip(status.stage_p50_us, status.stage_p99_us))
+    assert set(daemon.timing()["stages"]) == set(wire.STAGES)
