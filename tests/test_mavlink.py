@@ -117,14 +117,14 @@ class CommonClient:
         return statuses()[-1]
 
 
-def simulator_link(allocator_processes, clock: str):
+def simulator_link(allocator_processes, clock: str, *extra: str):
     """T1-1, an allocator with its actuators on MAVLink only, and a simulator link to it: (scenario, vehicle, port,
     link)."""
     scenario = get_scenario("T1-1")
     vehicle = scenario_vehicle(scenario)
     groups = {s.group: s.omega_n_rad_s for s in vehicle.surfaces}
     port = start(allocator_processes, "--actuators",
-                 f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}")
+                 f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}", *extra)
     return scenario, vehicle, port, MavlinkLink(vehicle, f"udpout:127.0.0.1:{port}", clock=clock)
 
 
@@ -273,7 +273,9 @@ class GroundStation(CommonClient):
 
 
 def test_a_ground_station_keeps_its_heartbeats_while_a_mavlink_simulator_flies(allocator_processes):
-    scenario, vehicle, port, link = simulator_link(allocator_processes, "realtime")
+    # a 40 ms budget: room on a busy 2-core machine, where a process may wait 20 ms for a core whatever it runs
+    # (with the 20 ms budget: 0 misses, and once 1 in 500 steps at load average 5)
+    scenario, vehicle, port, link = simulator_link(allocator_processes, "realtime", "--budget-ms", "40")
     try:
         with GroundStation(port) as gcs:
             assert link.wait_for_allocator(15.0)

@@ -173,22 +173,23 @@ def intrude_while_flying(allocator_processes, vehicle_id: str, intrude, duration
 def test_a_second_run_on_the_same_id_is_refused_while_the_first_flies_as_if_alone(allocator_processes):
     def second_run(client, link):
         other = open_session("peer", connect=[client.endpoint])
-        try:   # a second simulator on the same vehicle id: it sees the run in flight and holds, sending nothing
-            second = ZenohLink(other, link.vehicle, "shared", clock="realtime", run_id=link.run_id + 1)
-            assert second.wait_for_allocator(10.0) and wait_until(lambda: second.busy_with() is not None, 5.0)
-            held = second.step(Demand(y_des=np.zeros(3), effectiveness=G, actuator_state=np.zeros(12)))
+        try:   # a second simulator on the same vehicle id sees the run in flight: mpca-sim would not fly
+            second = ZenohLink(other, link.vehicle, "shared", clock="lockstep", run_id=link.run_id + 1)
+            assert second.wait_for_allocator(10.0)
+            free = second.wait_until_free(0.5)
+            owner = second.busy_with()
             second.close()
         finally:
             other.close()
         for k in range(100):   # and one that sends anyway, with its own run id
             client.put(keys.demand("shared"), client.demand(k, run_id=link.run_id + 2, lockstep=True))
-        return 100, second.busy_with(), held.method
+        return 100, free, owner
 
-    flown, solo, status, (sent, busy_with, held) = intrude_while_flying(allocator_processes, "shared", second_run,
-                                                                         duration_s=30.0)
+    flown, solo, status, (sent, free, owner) = intrude_while_flying(allocator_processes, "shared", second_run,
+                                                                     duration_s=50.0)
     np.testing.assert_array_equal(flown.command, solo.command)
     assert status.rejected_by_cause[wire.RejectCause.RUN_BUSY] == sent and status.rejected == sent
-    assert held == "run_busy" and busy_with is not None
+    assert not free and owner is not None
 
 
 def test_a_flood_of_another_runs_demands_does_not_change_the_active_runs_commands(allocator_processes):
@@ -198,21 +199,23 @@ def test_a_flood_of_another_runs_demands_does_not_change_the_active_runs_command
         y = rng.normal(0, 5, 3)
         demand = Demand(y_des=y, effectiveness=G * rng.uniform(0.5, 2.0), preview=np.tile(y, (10, 1)),
                         actuator_state=np.concatenate([VEHICLE.preferred_rad + rng.normal(0, 0.05, 6), np.zeros(6)]))
-        packets.append((int(rng.integers(1, 2**32)), demand, int(rng.integers(0, 2**32)), rng.integers(2, size=2)))
+        run_id = int(rng.integers(1, 2**32))
+        packets.append((run_id, wire.encode_demand(demand, run_id=run_id, sequence=int(rng.integers(0, 2**32)),
+                                                   time_usec=k, new_run=bool(rng.integers(2)),
+                                                   lockstep=bool(rng.integers(2)))))
 
     def flood(client, link):
         flooder = client.session.declare_publisher(keys.demand("flooded"), **MUST_ARRIVE)   # every one arrives
-        for burst in range(0, len(packets), 200):   # bounded bursts to 127.0.0.1
-            for run_id, demand, sequence, (new_run, lockstep) in packets[burst:burst + 200]:
-                flooder.put(wire.encode_demand(demand, run_id=run_id if run_id != link.run_id else 1,
-                                               sequence=sequence, time_usec=0, new_run=bool(new_run),
-                                               lockstep=bool(lockstep)))
+        mine = [packet for run_id, packet in packets if run_id != link.run_id]   # another run's, all of them
+        for burst in range(0, len(mine), 200):   # bounded bursts to 127.0.0.1
+            for packet in mine[burst:burst + 200]:
+                flooder.put(packet)
         flooder.undeclare()
-        return (len(packets),)
+        return (len(mine),)
 
-    flown, solo, status, (sent,) = intrude_while_flying(allocator_processes, "flooded", flood, duration_s=30.0)
+    flown, solo, status, (sent,) = intrude_while_flying(allocator_processes, "flooded", flood, duration_s=50.0)
     np.testing.assert_array_equal(flown.command, solo.command)
-    assert status.rejected_by_cause[wire.RejectCause.RUN_BUSY] == sent and status.rejected == sent
+    assert status.rejected_by_cause[wire.RejectCause.RUN_BUSY] == sent == 4000 and status.rejected == sent
     assert status.answered == flown.metrics.steps
 
 
