@@ -88,7 +88,9 @@ def test_a_restarted_allocator_gets_the_lock_back_before_its_commands_are_used(a
           f"{resumed_after_s * 1e3:.1f} ms after the new allocator served (seen back "
           f"{(outage.back_unix_s - serving) * 1e3:.1f} ms after); {link.stats.unconfirmed} unconfirmed answers")
     assert 0.0 <= resumed_after_s <= RESUME_WITHIN_S
-    assert "allocator_away" in result.method and not result.metrics.unstable
+    assert not result.metrics.unstable
+    if clock == "realtime":   # real time cannot wait: the outage is held; lockstep waits, and holds only if it is long
+        assert "allocator_away" in result.method
     if clock == "lockstep":
         uninterrupted = run(scenario, WireLink(vehicle), vehicle=vehicle)
         ratio = last_seconds_mse(result, 10.0) / last_seconds_mse(uninterrupted, 10.0)
