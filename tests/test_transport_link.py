@@ -119,7 +119,7 @@ def test_while_another_run_owns_the_vehicle_id_the_link_holds_and_sends_nothing(
 
 def test_a_zenoh_config_file_is_under_the_command_line_and_over_the_project_defaults(tmp_path):
     file = tmp_path / "zenoh.json5"
-    file.write_text(json.dumps({"mode": "router", "listen": {"endpoints": ["tcp/0.0.0.0:7447"]},
+    file.write_text(json.dumps({"mode": "router", "listen": {"endpoints": ["tcp/127.0.0.2:7447"]},
                                 "scouting": {"multicast": {"enabled": True}}, "transport": {"link": {"tx": {
                                     "lease": 5000}}}, "metadata": {"name": "from the file"}}))
     config = session_config("peer", listen=["tcp/127.0.0.1:7500"], config_file=file)
