@@ -9,7 +9,9 @@ round:
    cost, reported apart), then runs the same jobs through the campaign's own path (``execute.run_jobs`` storing
    each row in a DuckDB file): overhead per run = (wall − Σ in-process times) / runs, and, against the tasks' own
    times, (wall − Σ task times) / runs;
-3. the same with 2 workers: speed-up = wall(1 worker) / wall(2 workers).
+3. the same with 2 workers: speed-up = wall(1 worker) / wall(2 workers);
+4. as a control, the same jobs on 2 plain processes (``concurrent.futures``, warm): what this machine gives two
+   processes right now, with no Ray at all (on a busy machine the speed-up cannot exceed it).
 
 Ray's start (``ray.init``) is timed apart. Ray runs its workers at nice 15; here they run at this process's own
 niceness (``RAY_worker_niceness``), so that on a busy machine the in-process baseline and the workers compete
@@ -20,10 +22,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -58,7 +62,7 @@ def _on_ray(jobs: list[Job], vehicle, name: str, workers: int, folder: Path) -> 
         run_jobs(warm, vehicle, name, lambda row: None, concurrency)
         warm_s = time.perf_counter() - t1
         tasks: list[float] = []
-        with ResultStore(folder / f"bench_{workers}.duckdb") as store:
+        with ResultStore(folder / f"bench_{workers}_{time.time_ns()}.duckdb") as store:
             def keep(row: dict) -> None:
                 store.add(row)
                 tasks.append(row["wall_s"])
@@ -71,23 +75,36 @@ def _on_ray(jobs: list[Job], vehicle, name: str, workers: int, folder: Path) -> 
     return {"init_s": init_s, "warm_up_s": warm_s, "wall_s": wall, "task_sum_s": sum(tasks)}
 
 
+def _plain_processes(jobs: list[Job], vehicle, name: str, workers: int) -> float:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:   # no fork of Ray
+        list(pool.map(result_row, [replace(j.case, duration_s=WARM_UP_S) for j in jobs[:workers]],
+                      [j.allocator for j in jobs[:workers]], [vehicle] * workers, [name] * workers))
+        start = time.perf_counter()
+        list(pool.map(result_row, [j.case for j in jobs], [j.allocator for j in jobs], [vehicle] * len(jobs),
+                      [name] * len(jobs)))
+        return time.perf_counter() - start
+
+
 def _round(jobs: list[Job], vehicle, name: str, folder: Path) -> dict:
     serial = _serial(jobs, vehicle, name)
     one = _on_ray(jobs, vehicle, name, 1, folder)
     two = _on_ray(jobs, vehicle, name, 2, folder)
+    plain = _plain_processes(jobs, vehicle, name, 2)
     n = len(jobs)
     return {"runs": n, "per_run_s": serial / n, "serial_s": serial, "one_worker": one, "two_workers": two,
             "overhead_per_run_s": (one["wall_s"] - serial) / n,
             "overhead_vs_tasks_per_run_s": (one["wall_s"] - one["task_sum_s"]) / n,
             "overhead_pct": 100.0 * (one["wall_s"] - serial) / serial,
-            "speed_up": one["wall_s"] / two["wall_s"], "load_1min": os.getloadavg()[0]}
+            "speed_up": one["wall_s"] / two["wall_s"], "plain_two_processes_s": plain,
+            "plain_speed_up": serial / plain, "load_1min": os.getloadavg()[0]}
 
 
 def _line(r: dict) -> str:
     return (f"{r['runs']} runs: {r['per_run_s']:.3f} s per run in-process; 1 worker {r['one_worker']['wall_s']:.2f} s "
             f"(overhead {1e3 * r['overhead_per_run_s']:+.1f} ms per run = {r['overhead_pct']:+.1f} %, "
             f"{1e3 * r['overhead_vs_tasks_per_run_s']:+.1f} ms against the tasks' own times); 2 workers "
-            f"{r['two_workers']['wall_s']:.2f} s: speed-up {r['speed_up']:.2f}x; ray.init "
+            f"{r['two_workers']['wall_s']:.2f} s: speed-up {r['speed_up']:.2f}x (2 plain processes: "
+            f"{r['plain_speed_up']:.2f}x); ray.init "
             f"{r['one_worker']['init_s']:.1f} s, warm-up {r['one_worker']['warm_up_s']:.1f} s; load {r['load_1min']:.2f}")
 
 
@@ -106,7 +123,9 @@ def main(argv=None) -> int:
         for _ in range(args.rounds):
             rounds.append(_round(jobs, plan.vehicle, plan.spec.name, Path(folder)))
             print(_line(rounds[-1]), flush=True)
-    for key, label in (("per_run_s", "s per run"), ("overhead_pct", "% overhead"), ("speed_up", "x speed-up")):
+    for key, label in (("per_run_s", "s per run"), ("overhead_pct", "% overhead"),
+                       ("overhead_vs_tasks_per_run_s", "s overhead against the tasks' times"),
+                       ("speed_up", "x speed-up"), ("plain_speed_up", "x speed-up of 2 plain processes")):
         values = [r[key] for r in rounds]
         print(f"range: {min(values):.3g} .. {max(values):.3g} {label}")
     if args.json:
