@@ -111,9 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the scenario sets its actuators' zeta and omega_n")
     p.add_argument("--json", type=Path, metavar="OUT.json",
                    help="also write the metrics as JSON (rates rad/s, MSE (rad/s)^2, times ms, wall_s in s, steps)")
-    p.add_argument("--predict-flow-angles", action="store_true",
-                   help="the demand predictor also propagates alpha and beta over the horizon (default: off, the "
-                        "paper's theta held; see sim_client/controller.py)")
+    p.add_argument("--flow-angles", choices=("predict", "hold"),
+                   help="the demand predictor's alpha and beta over the horizon: predict (propagated from the "
+                        "predicted rates; the default with --fdm analytic) or hold (the paper's theta held; the "
+                        "only choice with --fdm jsbsim); see sim_client/controller.py")
     p.add_argument("--solver", choices=[s.value for s in TrackingSolver], default="osqp",
                    help="--allocator mpca: back end of the tracking QP, osqp or lcp (Lemke, paper §III.E); over a "
                         "transport it is the daemon's --solver (default: %(default)s)")
@@ -171,8 +172,8 @@ def format_summary(rep: CaseReport) -> str:
     sc = rep.scenario
     lines = [f"scenario    {sc.id}" + (f"  ({sc.description})" if sc.description else ""),
              *([f"fdm         {rep.fdm_start}"] if rep.fdm_start else []),
-             f"allocator   {rep.allocator}   duration {rep.duration_s:g} s   predict flow angles "
-             f"{'on' if rep.predict_flow_angles else 'off'}"]
+             f"allocator   {rep.allocator}   duration {rep.duration_s:g} s   flow angles "
+             f"{'predicted' if rep.predict_flow_angles else 'held'}"]
     for t_f, f in rep.result.failures:
         lines.append(f"failure     t = {t_f:g} s: {rep.surface_names[f.surface]} {f.kind.name.lower()}"
                      + (f" at {deg(f.position_rad):.3g} deg" if f.kind.name == "LOCKED" else "")
@@ -269,13 +270,18 @@ def _read(what: str, path, load):
         raise UsageError(f"bad {what} file: {path}: not UTF-8 text") from None
 
 
+def _flow_angles(choice: str | None) -> bool | None:
+    """run_case's ``predict_flow_angles`` for a ``--flow-angles`` choice (None: the FDM's default)."""
+    return None if choice is None else choice == "predict"
+
+
 def _load(args) -> tuple:
     """(base vehicle, scenario) as the arguments name them, checked against each other and ``--duration``."""
     base = _read("vehicle", args.vehicle, lambda: load_base_vehicle(args.vehicle))
     if args.fdm == "jsbsim" and base.jsbsim is None:
         raise UsageError(f"--fdm jsbsim: vehicle {base.name} has no [jsbsim] section (e.g. schemas/vehicles/f22.toml)")
-    if args.fdm == "jsbsim" and args.predict_flow_angles:
-        raise UsageError("--predict-flow-angles: the jsbsim FDM has no small-angle flow model to propagate")
+    if args.fdm == "jsbsim" and args.flow_angles == "predict":
+        raise UsageError("--flow-angles predict: the jsbsim FDM has no small-angle flow model to propagate")
     if args.scenario_file is None and args.scenario is None:
         if args.fdm != "jsbsim":
             raise UsageError("one of the arguments --scenario --scenario-file is required")
@@ -331,7 +337,7 @@ def _fly(args, base, scenario, link, telemetry) -> int:
     bar = ProgressBar(sys.stderr) if (not args.no_progress and sys.stderr.isatty()) else None
     try:
         settings = MPCASettings(tracking_solver=args.solver) if args.allocator == "mpca" else None
-        rep = run_case(scenario, args.allocator, args.duration, base, args.predict_flow_angles, progress=bar,
+        rep = run_case(scenario, args.allocator, args.duration, base, _flow_angles(args.flow_angles), progress=bar,
                        link=link, telemetry=telemetry, settings=settings, fdm=args.fdm)
     except BaseException as err:
         if telemetry is not None:   # what was logged stays readable (a file gets its footer)

@@ -123,6 +123,12 @@ class AnalyticFDM:
         pass
 
 
+def has_flow_model(fdm) -> bool:
+    """Whether ``fdm`` offers the small-angle flow model (α0, Z_α, Y_β) that lets the predictor propagate α and β
+    along the horizon (the analytic FDM does; JSBSim's tables do not reduce to it)."""
+    return hasattr(fdm, "z_alpha")
+
+
 def make_fdm(name: str, vehicle: Vehicle, ts: float, actuator_substeps: int, rk4_substeps: int = 2):
     """The FDM called ``name`` (one of :data:`FDM_NAMES`) for ``vehicle``; ``rk4_substeps``: analytic only."""
     if name == "analytic":

@@ -39,7 +39,7 @@ from mpca.sim_client.actuators import TruthActuators
 from mpca.sim_client.aero import Identification, effectiveness_scale
 from mpca.sim_client.command import rate_command
 from mpca.sim_client.controller import ControlOutput, FlightController, Gains, Predictor
-from mpca.sim_client.fdm import FlightDynamics, initial_trim, make_fdm
+from mpca.sim_client.fdm import FlightDynamics, has_flow_model, initial_trim, make_fdm
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 
 __all__ = ["AllocatorLink", "StepObserver", "Metrics", "RunResult", "run", "scenario_vehicle", "compute_metrics",
@@ -247,7 +247,7 @@ def _diverged(model: FlightDynamics) -> bool:
 
 def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None = None,
         vehicle: Vehicle | None = None, progress: Callable[[float, float], None] | None = None, *,
-        ideal_actuators: bool = False, trim_initial: bool = True, predict_flow_angles: bool = False,
+        ideal_actuators: bool = False, trim_initial: bool = True, predict_flow_angles: bool | None = None,
         gains: Gains | None = None, actuator_substeps: int = ACTUATOR_SUBSTEPS, rk4_substeps: int = 2,
         observer: StepObserver | None = None, fdm: str | FlightDynamics = "analytic") -> RunResult:
     """Run one scenario in closed loop with ``allocator`` and return metrics and recorded arrays.
@@ -255,7 +255,8 @@ def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None =
     ``vehicle``: the base vehicle (default: the default vehicle file); the run uses
     ``scenario_vehicle(scenario, vehicle)``, which the caller must also have built the allocator from.
     ``progress(t_s, duration_s)`` is called once per simulated second and at the end.
-    ``ideal_actuators``: δ = δ_cmd at once (tests). ``predict_flow_angles``: see ``Predictor`` (analytic FDM only).
+    ``ideal_actuators``: δ = δ_cmd at once (tests). ``predict_flow_angles``: see ``Predictor``; None (default): where the FDM
+    has a flow model (``fdm.has_flow_model``: the analytic one), else held.
     ``actuator_substeps`` must be a multiple of 2·``rk4_substeps`` (RK4 samples the actuator trajectory).
     ``observer``: told of each failure and recorded step (``StepObserver``), e.g. live Rerun telemetry.
     ``fdm``: the truth vehicle, a name of ``mpca.sim_client.fdm.FDM_NAMES`` (built for this run's vehicle and closed
@@ -265,7 +266,9 @@ def run(scenario: Scenario, allocator: AllocatorLink, duration_s: float | None =
     veh = scenario_vehicle(scenario, vehicle)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     model = make_fdm(fdm, veh, SAMPLE_PERIOD_S, actuator_substeps, rk4_substeps) if isinstance(fdm, str) else fdm
-    if predict_flow_angles and not hasattr(model, "z_alpha"):
+    if predict_flow_angles is None:
+        predict_flow_angles = has_flow_model(model)
+    if predict_flow_angles and not has_flow_model(model):
         raise ValueError(f"predict_flow_angles: the {model.name} FDM has no small-angle flow model to propagate")
     try:
         act = TruthActuators(veh, ts=SAMPLE_PERIOD_S, substeps=actuator_substeps, ideal=ideal_actuators)

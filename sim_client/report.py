@@ -46,7 +46,7 @@ from mpca.schemas.contract import SAMPLE_PERIOD_S, AllocationResult, Demand, Fai
 from mpca.service.allocator import METHOD_LABELS, Allocator
 from mpca.schemas.vehicle import Vehicle, load_vehicle
 from mpca.sim_client.chatter import chatter_metrics
-from mpca.sim_client.fdm import make_fdm
+from mpca.sim_client.fdm import has_flow_model, make_fdm
 from mpca.sim_client.loop import ACTUATOR_SUBSTEPS, RunResult, run
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
 from mpca.sim_client.transport_link import LINK_HOLDS
@@ -208,7 +208,7 @@ class CaseReport:
 
 
 def run_case(scenario: Scenario, method: str, duration_s: float | None = None, base_vehicle: Vehicle | None = None,
-             predict_flow_angles: bool = False, progress: Callable[[float, float], None] | None = None,
+             predict_flow_angles: bool | None = None, progress: Callable[[float, float], None] | None = None,
              link=None, telemetry=None, settings=None, fdm: str = "analytic") -> CaseReport:
     """Run one case in closed loop and report it (what ``mpca-sim`` and ``tools/reproduce_tables.py`` run).
 
@@ -218,7 +218,8 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
     method : the in-process allocator, one of :data:`IN_PROCESS_ALLOCATORS`; with ``link``, only a label.
     duration_s : simulated seconds; None: the scenario's own duration.
     base_vehicle : the vehicle the scenario modifies; None: the default vehicle file.
-    predict_flow_angles : let the predictor propagate α and β along the horizon (the paper holds them).
+    predict_flow_angles : let the predictor propagate α and β along the horizon (the paper holds them); None:
+        propagate them where the FDM has a flow model (the analytic one), hold them on JSBSim.
     progress : called as ``progress(t_s, duration_s)`` once per simulated second.
     link : an allocator link built for the scenario's vehicle (Zenoh, MAVLink, the wire link) instead of the
         in-process allocator.
@@ -242,6 +243,8 @@ def run_case(scenario: Scenario, method: str, duration_s: float | None = None, b
         link = RecordingLink(Allocator(vehicle, method, settings) if link is None else link)
     duration = scenario.duration_s if duration_s is None else float(duration_s)
     model = make_fdm(fdm, vehicle, SAMPLE_PERIOD_S, ACTUATOR_SUBSTEPS)
+    if predict_flow_angles is None:
+        predict_flow_angles = has_flow_model(model)
     try:
         result = run(scenario, link, duration_s=duration, vehicle=base, progress=progress,
                      predict_flow_angles=predict_flow_angles, observer=telemetry, fdm=model)

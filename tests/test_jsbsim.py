@@ -272,7 +272,7 @@ def test_cli_flies_jsbsim_without_a_scenario(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv, words", [
     (["--fdm", "jsbsim", "--scenario", "T1-1"], ["x40a", "no [jsbsim] section"]),
-    (["--fdm", "jsbsim", "--vehicle", str(AIRCRAFT["t38"][0]), "--predict-flow-angles"], ["--predict-flow-angles"]),
+    (["--fdm", "jsbsim", "--vehicle", str(AIRCRAFT["t38"][0]), "--flow-angles", "predict"], ["--flow-angles predict"]),
     (["--allocator", "mpca"], ["--scenario"]),
 ])
 def test_cli_jsbsim_usage_errors_are_one_line(capsys, argv, words):

@@ -18,12 +18,12 @@ def test_cli_runs_a_short_case_and_writes_the_metrics(tmp_path, capsys, allocato
     assert main(["--scenario", "T2-6", "--allocator", allocator, "--duration", "2", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     for word in ("pitch rate", "MSE", "max error", "roll rate", "yaw rate", "deg/s", "bounded", "p50", "p99",
-                 "wall", "100 steps"):
+                 "wall", "100 steps", "flow angles predicted"):   # the analytic FDM's default predictor
         assert word in text
     data = json.loads(out.read_text())
     assert METRIC_KEYS | {"wall_s", "steps"} <= set(data)
     assert data["steps"] == 100 and data["allocator"] == allocator and data["scenario"] == "T2-6"
-    assert data["unstable"] is False and data["wall_s"] > 0
+    assert data["unstable"] is False and data["wall_s"] > 0 and data["predict_flow_angles"] is True
     for key in ("mse", "max_err", "roll_max", "yaw_max"):
         assert isinstance(data[key], float) and 0 <= data[key] < 0.1
     assert sum(data["solver"]["status_counts"].values()) == 100
@@ -65,16 +65,16 @@ def test_cli_scenario_file_runs(tmp_path, capsys):
     path = tmp_path / "tail.toml"
     path.write_text("[scenario]\nid = 'tail-mid'\nbase = 'T1-2'\nduration_s = 1.0\n"
                     "[[failure]]\nsurface = 'right_tail'\nkind = 'locked'\ntime_s = 0.5\n")
-    assert main(["--scenario-file", str(path), "--allocator", "moic", "--predict-flow-angles"]) == 0
+    assert main(["--scenario-file", str(path), "--allocator", "moic", "--flow-angles", "hold"]) == 0
     out = capsys.readouterr().out
-    assert "tail-mid" in out and "right_tail locked" in out and "50 steps" in out and "predict flow angles on" in out
+    assert "tail-mid" in out and "right_tail locked" in out and "50 steps" in out and "flow angles held" in out
 
 
 def test_cli_help_lists_flags_and_scenarios(capsys):
     assert main(["--help"]) == 0
     text = capsys.readouterr().out
     for word in ("--scenario", "--allocator", "--duration", "--json", "--vehicle", "--scenario-file",
-                 "--predict-flow-angles", "default", "T1-1", "T2-8", "rad/s"):
+                 "--flow-angles", "default", "T1-1", "T2-8", "rad/s"):
         assert word in text
 
 

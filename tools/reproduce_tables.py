@@ -646,8 +646,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --plots: cases (of those run) whose MPCA command is drawn before and after the G-drift "
                         "correction, one more MPCA run each (default: %(default)s; '' for none)")
     p.add_argument("--vehicle", type=Path, metavar="FILE.toml", help="base vehicle file (default: x40a.toml)")
-    p.add_argument("--predict-flow-angles", action="store_true",
-                   help="the demand predictor also propagates alpha and beta (default: off, the paper's theta held)")
+    p.add_argument("--hold-flow-angles", action="store_true",
+                   help="the demand predictor holds alpha and beta over the horizon, as the paper does (default: "
+                        "off, they are propagated from the predicted rates)")
     return p
 
 
@@ -700,7 +701,7 @@ def execute(args, cases: list[str], methods: tuple, vehicle, command_cases: list
     pool = ProcessPoolExecutor(max_workers=args.jobs) if args.jobs > 1 else None
     try:
         results = run_all(cases, pool, args.duration, None if args.vehicle is None else str(args.vehicle),
-                          args.predict_flow_angles, args.plots is not None, methods=methods,
+                          not args.hold_flow_angles, args.plots is not None, methods=methods,
                           extra=tuple((c, BEFORE) for c in command_cases))
         runs_wall = time.perf_counter() - t0
         rows = build_cases(cases, results, vehicle, methods)
@@ -711,7 +712,7 @@ def execute(args, cases: list[str], methods: tuple, vehicle, command_cases: list
     duration = "scenario durations (50 s)" if args.duration is None else f"{args.duration:g} s per run"
     config = {"cases": cases, "allocators": list(methods), "duration": duration, "duration_s": args.duration,
               "jobs": args.jobs, "vehicle": vehicle.name if args.vehicle is None else str(args.vehicle),
-              "predict_flow_angles": args.predict_flow_angles, "wall_s": time.perf_counter() - t0,
+              "predict_flow_angles": not args.hold_flow_angles, "wall_s": time.perf_counter() - t0,
               "runs_wall_s": runs_wall, "cpu_count": os.cpu_count(), "source": source_state()}
     return {"results": results, "rows": rows, "verdict": verdicts(rows), "plots": plots, "config": config}
 

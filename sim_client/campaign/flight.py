@@ -38,7 +38,7 @@ METRIC_COLUMNS = {"mse": "pitch_mse", "max_err": "pitch_max_err", "roll_mse": "r
                   "unstable_time_s": "unstable_time_s", "compute_p50_ms": "compute_p50_ms",
                   "compute_p99_ms": "compute_p99_ms", "call_p50_ms": "call_p50_ms", "call_p99_ms": "call_p99_ms",
                   "steps": "steps", "wall_s": "run_wall_s"}
-_NOT_METRICS = {"scenario", "allocator", "duration_s", "predict_flow_angles"}  # the case's own, stored already
+_NOT_METRICS = {"scenario", "allocator", "duration_s"}  # the case's own, stored already
 ERROR_TEXT_CHARS = 4000      # the traceback's tail: enough for the raising frames, small in the table
 
 
