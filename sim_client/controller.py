@@ -29,8 +29,9 @@ would add a spurious catch-up term K_m(ω − ω_m) that the controller never pr
 demand minus the predictor's own value at i = 0) carries the feedback terms K_p ω̃ + K_i ∫ω̃ and f(ω) − f(ω_m)
 into every preview step, so the preview starts from the demand actually sent.
 
-Option ``propagate_flow_angles`` (default off = the paper's θ held): also predict α and β with the rigid body's
-kinematics (Heun's method on the same step), driven by ω̂. With θ held, the preview misses Cm_α·Δα over the
+Option ``propagate_flow_angles`` (off = the paper's θ held; the closed loop turns it on wherever the FDM has a flow
+model, ``fdm.has_flow_model``): also predict α and β with the rigid body's kinematics (Heun's method on the same
+step), driven by ω̂. With θ held, the preview misses Cm_α·Δα over the
 horizon, which on the default vehicle is most of y_des's change over 0.2 s during a pitch manoeuvre: on the T1-1
 run with ideal actuators the preview at i = N is off by up to 0.05 rad/s² (|y_des| ≤ 0.5) with θ held, and by
 1.4e-3 rad/s² with the flow angles predicted.

@@ -56,9 +56,8 @@ def test_a_restarted_allocator_gets_the_lock_back_before_its_commands_are_used(a
     """T2-6 (right tail locked at -1.5 deg) for 50 s; at 16 s the allocator is killed (SIGKILL, in a real-time
     flight) or stopped (SIGTERM, in a lockstep one) and a new one started. The tail is never commanded out of its
     lock band, the simulator uses a command of the new allocator within 0.5 s of its serving, the flight stays
-    bounded, and in lockstep the last 10 s track within 2x of an uninterrupted run. (In real time the outage itself,
-    seconds of held commands while the new process starts, and the late commands of a loaded machine weigh on the
-    tracking too much for a fixed ratio; lockstep holds only the steps the allocator is away for.)"""
+    bounded, and the last 10 s track within 2x of an uninterrupted run (measured: 1.000x in real time, the outage
+    of about 1.2 s costing 1e4x in its own 5 s and 80x in the next 5 s)."""
     scenario, vehicle, endpoint, first = flight(allocator_processes, "T2-6", "phoenix")
     session = open_session("peer", connect=[endpoint])
     try:
@@ -91,11 +90,10 @@ def test_a_restarted_allocator_gets_the_lock_back_before_its_commands_are_used(a
     assert not result.metrics.unstable
     if clock == "realtime":   # real time cannot wait: the outage is held; lockstep waits, and holds only if it is long
         assert "allocator_away" in result.method
-    if clock == "lockstep":
-        uninterrupted = run(scenario, WireLink(vehicle), vehicle=vehicle)
-        ratio = last_seconds_mse(result, 10.0) / last_seconds_mse(uninterrupted, 10.0)
-        print(f"last 10 s pitch MSE: {ratio:.3f}x the uninterrupted run's")
-        assert ratio <= 2.0
+    uninterrupted = run(scenario, WireLink(vehicle), vehicle=vehicle)
+    ratio = last_seconds_mse(result, 10.0) / last_seconds_mse(uninterrupted, 10.0)
+    print(f"last 10 s pitch MSE: {ratio:.3f}x the uninterrupted run's")
+    assert ratio <= 2.0
 
 
 class StuckInjector:
