@@ -273,9 +273,8 @@ class GroundStation(CommonClient):
 
 
 def test_a_ground_station_keeps_its_heartbeats_while_a_mavlink_simulator_flies(allocator_processes):
-    # a 40 ms budget: room on a busy 2-core machine, where a process may wait 20 ms for a core whatever it runs
-    # (with the 20 ms budget: 0 misses, and once 1 in 500 steps at load average 5)
-    scenario, vehicle, port, link = simulator_link(allocator_processes, "realtime", "--budget-ms", "40")
+    # the daemon's own 20 ms budget (measured: 0 misses in 4 runs at load average 2.5 with a campaign running)
+    scenario, vehicle, port, link = simulator_link(allocator_processes, "realtime")
     try:
         with GroundStation(port) as gcs:
             assert link.wait_for_allocator(15.0)
