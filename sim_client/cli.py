@@ -68,8 +68,9 @@ def _scenario_list() -> str:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run one closed-loop case of the reentry vehicle with a control allocator, in-process, and "
-                    "print the tracking metrics (the paper's Tables 1 and 2: Luo et al., AIAA JGCD 2007).",
+        description="Run one closed-loop case of a vehicle (the X-40A-like reentry vehicle by default, or a JSBSim "
+                    "aircraft with --fdm jsbsim) with a control allocator, in-process or through the allocator daemon, "
+                    "and print the tracking metrics (the paper's Tables 1 and 2: Luo et al., AIAA JGCD 2007).",
         epilog="scenario ids (--scenario):\n" + _scenario_list() + "\n\n"
                "Metrics: error = reference-model rate minus body rate; MSE in (rad/s)^2, max errors in rad/s "
                "(deg/s in brackets); 'unstable' = a body rate left +-3 rad/s (the run stops there).\n"

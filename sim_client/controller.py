@@ -45,7 +45,7 @@ import numpy as np
 
 from mpca.schemas.contract import HORIZON_STEPS, SAMPLE_PERIOD_S
 
-from mpca.sim_client.aero import TruthAero
+from mpca.sim_client.fdm import FlightDynamics
 
 
 
@@ -76,7 +76,7 @@ class ControlOutput:
 class FlightController:
     """Reference model + PID outer loop + dynamic inversion (paper §II, eq. 4). Deterministic; keeps its state."""
 
-    def __init__(self, aero: TruthAero, ts: float = SAMPLE_PERIOD_S, gains: Gains | None = None):
+    def __init__(self, aero: FlightDynamics, ts: float = SAMPLE_PERIOD_S, gains: Gains | None = None):
         self.aero = aero
         self.ts = float(ts)
         self.gains = gains or Gains()
@@ -107,7 +107,7 @@ class FlightController:
 class Predictor:
     """Preview y_des(k+1..k+N) of the demand (paper §III.C with docs/design.md §3's corrections; module docstring)."""
 
-    def __init__(self, aero: TruthAero, ts: float = SAMPLE_PERIOD_S, k_m: np.ndarray | None = None, horizon: int = HORIZON_STEPS,
+    def __init__(self, aero: FlightDynamics, ts: float = SAMPLE_PERIOD_S, k_m: np.ndarray | None = None, horizon: int = HORIZON_STEPS,
                  propagate_flow_angles: bool = False):
         if horizon < 1:
             raise ValueError(f"horizon = {horizon!r}: must be ≥ 1")
