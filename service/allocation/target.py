@@ -72,11 +72,32 @@ Decision vector z = [u^r_0..u^r_{N−1} (mN) | x^s_1..x^s_N (2mN)].
 from __future__ import annotations
 
 import numpy as np
+from numpy.linalg import LinAlgError
+from scipy.linalg import cho_factor, cho_solve
 
 from .actuator import ActuatorModel, prediction_matrices
 from .horizon import per_step
 from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
 from .settings import PreferredInput, TargetSettings
+
+
+WELL_CONDITIONED = 1e-6   # smallest/largest Cholesky pivot of KW⁻¹Kᵀ (condition ≤ ~1e12) for the direct solve
+
+
+def weighted_right_inverse(k: np.ndarray, w_inv: np.ndarray) -> np.ndarray:
+    """W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹ for a 0/1 diagonal W⁻¹ (``w_inv``): the minimum-energy input map of u^p, the paper's
+    weighted pseudo-inverse. By a Cholesky factorisation of KW⁻¹Kᵀ (3N × 3N), a tenth of the cost of an SVD of K,
+    which a refresh of G pays (on JSBSim's F-22, every other step); where KW⁻¹Kᵀ is singular (an axis the free
+    surfaces cannot move) or nearly so, the pseudo-inverse W⁻¹(KW⁻¹)⁺, its limit."""
+    kw = k * w_inv
+    try:
+        factor = cho_factor(kw @ k.T)
+        diagonal = np.abs(np.diag(factor[0]))
+        if diagonal.min() > WELL_CONDITIONED * diagonal.max():
+            return cho_solve(factor, kw).T
+    except LinAlgError:
+        pass
+    return w_inv[:, None] * np.linalg.pinv(kw)
 
 
 def current_effectiveness_reference(reference: np.ndarray, planned_positions: np.ndarray, g_now: np.ndarray,
@@ -139,8 +160,7 @@ class TargetProblem:
         self._fixed = np.zeros(m, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
-        w_inv = np.tile(~self._fixed, N)           # diag(W⁻¹) of the weighted minimum-energy u^p
-        self._k_pinv = w_inv[:, None] * np.linalg.pinv(self._k * w_inv)   # W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹, cached with K
+        self._k_pinv = weighted_right_inverse(self._k, np.tile(~self._fixed, N))   # cached with K
         self._hessian.write(qp.P, 2 * (s.output_slack_weight * self._k.T @ self._k + s.input_weight * np.eye(m * N)))
         self._scale = scale
         u_lo, u_hi, x_lo, x_hi = limits
