@@ -41,7 +41,6 @@ from mpca.sim_client.chatter import chatter_line
 from mpca.sim_client.fdm import FDM_NAMES
 from mpca.sim_client.report import CaseReport, deg, load_base_vehicle, run_case
 from mpca.sim_client.rerun_sink import DEFAULT_CONNECT_URL, DEFAULT_PORT, RerunMode, TelemetryError, parse_rerun_mode
-from mpca.sim_client.transport_link import link_counts
 from mpca.sim_client.scenarios import SCENARIO_IDS, SCENARIOS, ScenarioFileError, get_scenario, load_scenario_file
 
 PROG = "mpca-sim"
@@ -251,7 +250,7 @@ def _connect(args, base, scenario, cleanup: contextlib.ExitStack):
 
 def format_link(link) -> str:
     """The transport's part of the summary: demand-to-command latency and what went wrong."""
-    c = link_counts(link.stats)
+    c = link.stats.counts()
     latency = "no answer" if c["answered"] == 0 else \
         f"p50 {c['latency_p50_ms']:.3f} ms, p99 {c['latency_p99_ms']:.3f} ms, max {c['latency_max_ms']:.3f} ms"
     return (f"link        {link.name} {link.clock}: demand->command {latency}; {c['late']} late, {c['lost']} lost, "
@@ -357,7 +356,7 @@ def _fly(args, base, scenario, link, telemetry) -> int:
     if args.json is not None:
         try:
             document = rep.to_json() | ({} if link is None else {"link": {"name": link.name, "clock": link.clock}
-                                                                          | link_counts(link.stats)})
+                                                                          | link.stats.counts()})
             args.json.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n")
         except OSError as err:
             print(f"{PROG}: error: cannot write {args.json}: {err.strerror or err}", file=sys.stderr)

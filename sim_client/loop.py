@@ -49,6 +49,10 @@ UNSTABLE_RATE_RAD_S = 3.0
 ACTUATOR_SUBSTEPS = 20   # truth-actuator substeps per control step (1 ms)
 
 
+# AllocationResult.method of a step a transport link answered by holding the last command (transport_link.py)
+LINK_HOLDS = ("late", "allocator_away", "failure_unconfirmed", "run_busy")
+
+
 class AllocatorLink(Protocol):
     """What the loop needs from an allocator (in-process object, or a transport client with the same methods)."""
 

@@ -47,9 +47,8 @@ from mpca.service.allocator import METHOD_LABELS, Allocator
 from mpca.schemas.vehicle import Vehicle, load_vehicle
 from mpca.sim_client.chatter import chatter_metrics
 from mpca.sim_client.fdm import has_flow_model, make_fdm
-from mpca.sim_client.loop import ACTUATOR_SUBSTEPS, RunResult, run
+from mpca.sim_client.loop import ACTUATOR_SUBSTEPS, LINK_HOLDS, RunResult, run
 from mpca.sim_client.scenarios import Scenario, scenario_vehicle
-from mpca.sim_client.transport_link import LINK_HOLDS
 
 __all__ = ["IN_PROCESS_ALLOCATORS", "RecordingLink", "CaseReport", "run_case", "load_base_vehicle",
            "native_stdout_to_stderr", "deg", "finite_or_none"]

@@ -37,8 +37,6 @@ log = logging.getLogger("mpca.sim")
 LOCKSTEP_TIMEOUT_S = 2.0   # lockstep: how long one command may take before the step counts as lost
 FAILURE_SETTLE_S = 0.5     # a status this soon after a failure report may predate it: no reason to send it again
 CLOCKS = ("lockstep", "realtime")
-# AllocationResult.method of a step the link held the last command
-LINK_HOLDS = ("late", "allocator_away", "failure_unconfirmed", "run_busy")
 
 
 @dataclass
@@ -70,18 +68,17 @@ class LinkStats:
     locked_out: int = 0        # steps held because another run owned the vehicle id
     outages: list[Outage] = field(default_factory=list)
 
-
-def link_counts(stats: "LinkStats") -> dict:
-    """The link's counts and latency percentiles (ms) for a run's JSON: what went wrong on the way."""
-    latencies = np.asarray(stats.latencies_s) * 1e3
-    spread = {f"latency_{name}_ms": float(np.percentile(latencies, q)) if latencies.size else None
-              for name, q in (("p50", 50), ("p99", 99), ("p999", 99.9), ("max", 100))}
-    resumed = [o.resumed_unix_s - o.back_unix_s for o in stats.outages if o.resumed_unix_s and o.back_unix_s]
-    return {"late": stats.late, "lost": stats.lost, "fallbacks": stats.fallbacks,
-            "deadline_misses": stats.deadline_misses, "held_allocator_away": stats.held_allocator_away,
-            "allocator_losses": stats.allocator_losses, "answered": int(latencies.size),
-            "unconfirmed": stats.unconfirmed, "failure_resends": stats.failure_resends,
-            "locked_out": stats.locked_out, "resumed_after_back_ms": [round(s * 1e3, 1) for s in resumed]} | spread
+    def counts(self) -> dict:
+        """The link's counts and latency percentiles (ms) for a run's JSON: what went wrong on the way."""
+        latencies = np.asarray(self.latencies_s) * 1e3
+        spread = {f"latency_{name}_ms": float(np.percentile(latencies, q)) if latencies.size else None
+                  for name, q in (("p50", 50), ("p99", 99), ("p999", 99.9), ("max", 100))}
+        resumed = [o.resumed_unix_s - o.back_unix_s for o in self.outages if o.resumed_unix_s and o.back_unix_s]
+        return {"late": self.late, "lost": self.lost, "fallbacks": self.fallbacks,
+                "deadline_misses": self.deadline_misses, "held_allocator_away": self.held_allocator_away,
+                "allocator_losses": self.allocator_losses, "answered": int(latencies.size),
+                "unconfirmed": self.unconfirmed, "failure_resends": self.failure_resends,
+                "locked_out": self.locked_out, "resumed_after_back_ms": [round(s * 1e3, 1) for s in resumed]} | spread
 
 
 class TransportLink:
