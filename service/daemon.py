@@ -75,9 +75,12 @@ class AllocatorDaemon:
             return call()
 
     def _after_step(self, outcome) -> None:
-        """What may wait until the answer is out: the telemetry row and, now and then, a young collection."""
-        if outcome is not None and self.telemetry is not None:
-            self._log_step(outcome)
+        """What may wait until the answer is out: the allocators' preparation for the next step (a refresh of
+        G), the telemetry row and, now and then, a young collection."""
+        if outcome is not None:
+            self.monitor.prepare_next()
+            if self.telemetry is not None:
+                self._log_step(outcome)
         self._steps_since_gc += 1
         if self._steps_since_gc >= GC_EVERY_STEPS:
             gc.collect(0)

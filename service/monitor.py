@@ -297,6 +297,12 @@ class StepMonitor:
             stage.method.reset()
             stage.method.prepare()
 
+    def prepare_next(self) -> None:
+        """What the next step would otherwise pay, done now (once an answer is out): each stage's ``prepare``,
+        which for MPCA writes a refresh of G that the last step noted. The numbers do not depend on it."""
+        for stage in self.chain.stages:
+            stage.method.prepare()
+
     def _hold(self, demand: Demand) -> AllocationResult:
         g = demand.effectiveness
         return AllocationResult(command_rad=self.last_command.copy(), unallocated=demand.y_des - g @ self.last_command,

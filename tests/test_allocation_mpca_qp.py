@@ -143,6 +143,95 @@ def test_production_mpca_command_matches_reference_twin_along_generated_sequence
     assert max(gaps) <= OBJECTIVE_GAP
 
 
+# --- the unconstrained solution (MPCASettings.unconstrained_first) ------------------------------------------
+
+EXACT_ATOL = 1e-7   # the unconstrained solution vs Clarabel at 1e-12 (rad, rad/s); measured below 1e-8
+
+
+def mismatched_second_step(rng, settings=MPCASettings()):
+    """An MPCA after two steps of a reachable instance, the second from an actuator state 1e-4 rad/(rad/s) off the
+    model's prediction, so that the tracking QP starts away from its target (x̄_0 ≠ 0)."""
+    g, x, y, preview = random_instance(rng, reachable=True)
+    mpca = MPCA(VEHICLE, settings)
+    mpca.reset(x)
+    mpca.step(Demand(y_des=y, effectiveness=g, preview=preview, actuator_state=x))
+    x_next = mpca.state.state_estimate + 1e-4 * rng.standard_normal(2 * M)
+    result = mpca.step(Demand(y_des=preview[0], effectiveness=g, preview=np.vstack([preview[1:], preview[-1:]]),
+                              actuator_state=x_next))
+    return mpca, result
+
+
+def test_unconstrained_solution_is_the_exact_optimum_where_no_constraint_is_active():
+    """Both QPs answered without an iteration (reachable targets, a small tracking error): each z equals a tight
+    interior-point solution of the same QP data, the objective is the QP's own at z, and the tracking QP's
+    multipliers satisfy stationarity Pz + q + Aᵀy = 0 (only its model rows carry one)."""
+    rng, checked = np.random.default_rng(40), 0
+    for _ in range(30):
+        mpca, result = mismatched_second_step(rng)
+        target, tracking = mpca.last_target, mpca.last_tracking
+        assert result.status == SolveStatus.SOLVED
+        if target.iterations or tracking.iterations:   # a limit binds on this instance (about half): OSQP's
+            continue
+        checked += 1
+        assert np.max(np.abs(mpca.tracking.first_input(tracking.z))) > 1e-6       # the tracking QP did act
+        for solution, qp in ((target, mpca.target.qp), (tracking, mpca.tracking.qp)):
+            np.testing.assert_allclose(solution.z, clarabel_direct(qp), rtol=0, atol=EXACT_ATOL)
+            assert solution.objective == pytest.approx(qp.objective(solution.z), rel=1e-9, abs=1e-12)
+        qp = mpca.tracking.qp
+        p_full = qp.P + qp.P.T - np.diag(qp.P.diagonal())
+        stationarity = p_full @ tracking.z + qp.q + qp.A.T @ tracking.y
+        assert np.max(np.abs(stationarity)) <= 1e-9 * max(1.0, np.max(np.abs(p_full @ tracking.z)))
+    assert checked >= 10
+
+
+def test_unconstrained_first_leaves_binding_limits_to_osqp_and_matches_it_when_free():
+    """Where a limit binds (unreachable demands) the QPs go to OSQP (iterations > 0); where none does, the
+    command equals OSQP's on the same steps within OSQP's production tolerance (docs/design.md §9)."""
+    rng = np.random.default_rng(41)
+    for _ in range(6):
+        g, x, y, preview = random_instance(rng, reachable=False)
+        mpca, result, _, _ = solved_pair(g, x, y, preview)
+        assert mpca.last_target.iterations > 0
+    compared = 0
+    for seed in range(12):
+        exact, _ = mismatched_second_step(np.random.default_rng(seed))
+        iterative, _ = mismatched_second_step(np.random.default_rng(seed), MPCASettings(unconstrained_first=False))
+        assert iterative.last_target.iterations > 0
+        if exact.last_target.iterations:
+            continue
+        compared += 1
+        assert math.degrees(np.max(np.abs(exact.state.last_command - iterative.state.last_command))) <= FIRST_COMMAND_DEG
+    assert compared >= 3
+
+
+def test_a_noted_refresh_gives_the_same_numbers_whether_prepare_writes_it_or_the_next_step():
+    """The daemon calls prepare() after each answer (it writes a refresh of G the step noted); an in-process
+    loop does not, and the next step writes it: the commands are the same to the bit. Both allocators are
+    warmed up first as the deadline monitor does (a step, a reset, the solvers set up)."""
+    steps = generate_steps(VEHICLE, steps_per_segment=60, seed=3)
+    runs = {}
+    for prepared in (False, True):
+        commands, pair = [], {}
+
+        def allocate(step, demand):
+            if step.index == 0:
+                pair["a"] = MPCA(VEHICLE)
+                pair["a"].step(demand)
+                pair["a"].reset()
+                pair["a"].prepare()
+            if step.failure is not None:
+                pair["a"].set_failure(step.failure)
+            command = pair["a"].step(demand).command_rad
+            if prepared:
+                pair["a"].prepare()
+            commands.append(command)
+            return command
+
+        replay(VEHICLE, steps, allocate)
+        runs[prepared] = np.array(commands)
+    assert np.array_equal(runs[False], runs[True])
+
+
 # --- independent formulations -------------------------------------------------------------------------------
 
 def riccati_by_iteration(a, b, q, r, iterations=5000):

@@ -7,8 +7,13 @@ The sequence is recorded from a closed-loop run of a paper scenario (default T2-
 the failure reports; each path then replays exactly those inputs in this one process. ``--sequence generated``
 replays the harsh offline-verification sequence instead (jumps, saturation, every failure kind).
 
+``mpca_osqp`` is the production MPCA: each QP first tries its unconstrained solution (exact where no
+constraint is active, no iteration) and goes to OSQP otherwise; ``mpca_iterative`` is the same MPCA with every QP
+sent to OSQP (``unconstrained_first = False``, the behaviour before), the baseline of that path.
+
 Timing is the allocator's step alone (perf_counter around ``step``), with the garbage collector off during
-the timed call and run between calls, as the daemon does. The cvxpy path rebuilds and re-solves its problems
+the timed call and run between calls, as the daemon does; ``prepare()`` is called after each step, untimed by
+it, as the daemon does once its answer is out (MPCA writes a refresh of G there), and reported apart. The cvxpy path rebuilds and re-solves its problems
 every step (Clarabel at 1e-10) and is timed on every ``--reference-every``-th step, its state synchronised
 from the OSQP path first so that both solve the same problems. The LCP path is timed on every step, its state
 likewise handed over from an OSQP twin before each step, so that only the tracking back end differs: it reports
@@ -42,7 +47,8 @@ from mpca.service.allocation.settings import LcpSettings, LcpWarmStart, MPCASett
 from mpca.service.allocation.wls import WLS  # noqa: E402
 from mpca.schemas.vehicle import DEFAULT_VEHICLE, load_vehicle  # noqa: E402
 
-PATHS = ("mpca_osqp", "mpca_lcp", "mpca_cvxpy", "moic", "pinv", "wls")
+PATHS = ("mpca_osqp", "mpca_iterative", "mpca_lcp", "mpca_cvxpy", "moic", "pinv", "wls")
+ITERATIVE = MPCASettings(unconstrained_first=False)   # every QP to its back end: the baseline of the exact path
 
 
 class Recorder:
@@ -103,8 +109,9 @@ def timed_step(allocator, demand, times: list, iterations: list):
 
 
 def timed_replay(make, events):
-    """Per-step seconds and iteration counts of ``make()``'s allocator over ``events``."""
-    allocator, times, iterations = make(), [], []
+    """Per-step seconds and iteration counts of ``make()``'s allocator over ``events``, and the seconds of each
+    ``prepare()`` called after a step, untimed by the step as in the daemon (MPCA writes a noted refresh of G)."""
+    allocator, times, iterations, prepares = make(), [], [], []
     gc.collect()
     for kind, item in events:
         if kind == "reset":
@@ -113,7 +120,10 @@ def timed_replay(make, events):
             allocator.set_failure(item)
         else:
             timed_step(allocator, item, times, iterations)
-    return np.array(times), np.array(iterations)
+            start = time.perf_counter()
+            allocator.prepare()
+            prepares.append(time.perf_counter() - start)
+    return np.array(times), np.array(iterations), np.array(prepares)
 
 
 def reference_replay(vehicle, events, every: int):
@@ -144,7 +154,7 @@ def lcp_replay(vehicle, events, warm_start: LcpWarmStart):
     before each step (so that only the tracking back end differs). Returns (times, MPCA iterations, pivots,
     command differences to the twin in rad, Counter of the warm starts used)."""
     from collections import Counter
-    settings = MPCASettings(tracking_solver="lcp", lcp=LcpSettings(warm_start=warm_start))
+    settings = MPCASettings(tracking_solver="lcp", lcp=LcpSettings(warm_start=warm_start), unconstrained_first=False)
 
     def pair():
         return MPCA(vehicle), MPCA(vehicle, settings)
@@ -166,11 +176,16 @@ def lcp_replay(vehicle, events, warm_start: LcpWarmStart):
     return np.array(times), np.array(iterations), np.array(pivots), np.array(diffs), starts
 
 
-def stats(times: np.ndarray, iterations: np.ndarray) -> dict:
+def stats(times: np.ndarray, iterations: np.ndarray, prepares: np.ndarray | None = None) -> dict:
     ms = times * 1e3
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max()), "steps": int(ms.size),
-            "iterations_p50": float(np.median(iterations)), "iterations_max": int(iterations.max())}
+    report = {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+              "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max()), "steps": int(ms.size),
+              "iterations_p50": float(np.median(iterations)), "iterations_max": int(iterations.max()),
+              "share_without_iterations": float(np.mean(iterations == 0))}
+    if prepares is not None:
+        report |= {"prepare_p99_ms": float(np.percentile(prepares, 99) * 1e3),
+                   "prepare_max_ms": float(prepares.max() * 1e3)}
+    return report
 
 
 def main(argv=None) -> int:
@@ -209,7 +224,8 @@ def main(argv=None) -> int:
     sequence["steps"] = sum(1 for kind, _ in events if kind == "demand")
 
     report = {}
-    makers = {"mpca_osqp": lambda: MPCA(vehicle), "moic": lambda: MOIC(vehicle),
+    makers = {"mpca_osqp": lambda: MPCA(vehicle), "mpca_iterative": lambda: MPCA(vehicle, ITERATIVE),
+              "moic": lambda: MOIC(vehicle),
               "pinv": lambda: PseudoInverse(vehicle), "wls": lambda: WLS(vehicle)}
     for name in paths:
         if name in makers:
@@ -227,7 +243,8 @@ def main(argv=None) -> int:
     report["machine"] = {"python": platform.python_version(),
                          "processor": platform.processor() or platform.machine()}
     ratios = {}
-    for a, b, key in (("mpca_cvxpy", "mpca_osqp", "cvxpy_over_osqp"), ("mpca_lcp", "mpca_osqp", "lcp_over_osqp"),
+    for a, b, key in (("mpca_osqp", "mpca_iterative", "osqp_over_iterative"),
+                      ("mpca_cvxpy", "mpca_osqp", "cvxpy_over_osqp"), ("mpca_lcp", "mpca_osqp", "lcp_over_osqp"),
                       ("mpca_osqp", "moic", "mpca_osqp_over_moic"), ("pinv", "moic", "pinv_over_moic"),
                       ("wls", "moic", "wls_over_moic")):
         if a in report and b in report:
@@ -236,12 +253,17 @@ def main(argv=None) -> int:
     report["ratios"] = ratios
 
     print(f"sequence: {sequence}")
-    print(f"{'path':<12} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8} {'p99.9 ms':>9} {'max ms':>8} {'iter p50':>9} "
+    print(f"{'path':<15} {'steps':>6} {'p50 ms':>8} {'p99 ms':>8} {'p99.9 ms':>9} {'max ms':>8} {'iter p50':>9} "
           f"{'iter max':>9}")
     for name in paths:
         r = report[name]
-        print(f"{name:<12} {r['steps']:>6} {r['p50_ms']:>8.3f} {r['p99_ms']:>8.3f} {r['p999_ms']:>9.3f} "
+        print(f"{name:<15} {r['steps']:>6} {r['p50_ms']:>8.3f} {r['p99_ms']:>8.3f} {r['p999_ms']:>9.3f} "
               f"{r['max_ms']:>8.3f} {r['iterations_p50']:>9.0f} {r['iterations_max']:>9d}")
+    for name in ("mpca_osqp", "mpca_iterative"):
+        if name in report:
+            r = report[name]
+            print(f"{name}: {100 * r['share_without_iterations']:.1f} % of steps answered by the unconstrained "
+                  f"solution; prepare() after a step p99 {r['prepare_p99_ms']:.3f} ms, max {r['prepare_max_ms']:.3f} ms")
     if "mpca_lcp" in report:
         r = report["mpca_lcp"]
         print(f"mpca_lcp: Lemke pivots p50 {r['pivots_p50']:g}, p99 {r['pivots_p99']:g}, max {r['max_pivots']} "

@@ -27,7 +27,7 @@ from .effectiveness import FailureSet, apply_failures, axis_scale, validate_fail
 from .horizon import preview_horizon
 from .limits import saturation_flags
 from .lcp import LcpSolver
-from .qp import OsqpSolver, QPBackend
+from .qp import OsqpSolver, QPBackend, QPSolution
 from .settings import MPCASettings, TrackingSolver
 from .target import TargetProblem, current_effectiveness_reference
 from .tracking import TrackingProblem
@@ -71,6 +71,7 @@ class MPCA:
         else:
             self._make_tracking_solver = self._make_solver
         self._configured = None  # G, limits and what derives from them, as last written into the QPs
+        self._unconstrained_first = settings.unconstrained_first and solver_factory is None
         self.reset()
 
     def reset(self, actuator_state: np.ndarray | None = None) -> None:
@@ -78,7 +79,8 @@ class MPCA:
         The solvers are made anew too, so a reset allocator computes exactly what a new one would. Reported
         failures stay in force: they describe the vehicle, not the run (as in MOIC)."""
         self.target_solver, self.tracking_solver = self._make_solver(), self._make_tracking_solver()
-        self._configured = self._time_limit = None
+        self._configured = self._time_limit = self._refresh_due = None   # _refresh_due: (G, lower, upper)
+        self._unsent_matrices = {"target": True, "tracking": True}  # matrices written since each back end solved
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
         failures = self.state.failures if hasattr(self, "state") else FailureSet()
@@ -87,8 +89,11 @@ class MPCA:
         self.last_target = self.last_tracking = None  # the last usable QPSolutions, for diagnostics
 
     def prepare(self) -> None:
-        """Set both solvers up now on the QPs as they stand, so that the next step pays no set-up cost
-        (the deadline monitor does this when it warms up)."""
+        """Do now what the next step would otherwise pay: set both solvers up on the QPs as they stand (the
+        deadline monitor's warm-up) and write a refresh of G that the last step noted (the daemon, once each
+        answer is out)."""
+        if self._refresh_due is not None:
+            self._write_matrices(*self._refresh_due)
         self.target_solver.prepare(self.target.qp)
         self.tracking_solver.prepare(self.tracking.qp)
 
@@ -119,14 +124,25 @@ class MPCA:
         validate_failure(failure, self.vehicle.m)
         self.state = replace(self.state, failures=self.state.failures.with_failure(failure))
 
-    def _configure(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
-        """Re-derive the matrices and limits when G moved by more than the refresh change, or the limits or
-        failures changed; otherwise keep them (the common case: only vectors change). True on a change."""
+    def _configure(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Bring the QP matrices up to date for this step. New limits or failures (or the first step) are written
+        now, with this G. A G that has moved by more than the refresh change is only noted: this step keeps the
+        matrices it has (the drift correction covers the difference) and the refresh is written by
+        :meth:`prepare` once the answer is out, or at the start of the next step if nothing called it; either
+        way the next step sees the same matrices, so the numbers do not depend on the shell."""
         c = self._configured
-        if c is not None and c["failures"] == self.state.failures and np.array_equal(c["lower"], lower) \
-                and np.array_equal(c["upper"], upper) and np.linalg.norm(g - c["g"]) <= \
-                self.settings.effectiveness_refresh_change * np.linalg.norm(c["g"]):
-            return False
+        if c is None or c["failures"] != self.state.failures or not np.array_equal(c["lower"], lower) \
+                or not np.array_equal(c["upper"], upper):
+            self._write_matrices(g, lower, upper)
+            return
+        if self._refresh_due is not None:
+            self._write_matrices(*self._refresh_due)
+            c = self._configured
+        if np.linalg.norm(g - c["g"]) > self.settings.effectiveness_refresh_change * np.linalg.norm(c["g"]):
+            self._refresh_due = (g, lower, upper)
+
+    def _write_matrices(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Re-derive the matrices and limits from G and the limits, and write them into both QPs."""
         rate = self.model.rate_max_rad_s
         c = {"g": g, "lower": lower, "upper": upper, "failures": self.state.failures, "scale": axis_scale(g),
              "x_lower": np.concatenate([lower, -rate]), "x_upper": np.concatenate([upper, rate])}
@@ -137,8 +153,8 @@ class MPCA:
         self.target.configure(g, c["scale"], c["limits"], fixed)
         refresh = self._configured is None or self._configured["failures"] != c["failures"]
         self.tracking.configure(g, c["scale"], lower, upper, c["x_lower"], c["x_upper"], refresh)
-        self._configured = c
-        return True
+        self._configured, self._refresh_due = c, None
+        self._unsent_matrices = {"target": True, "tracking": True}
 
     def _reference_start(self, x_k: np.ndarray, x_lower: np.ndarray, x_upper: np.ndarray) -> np.ndarray:
         """x^r_0: carried from the last step (or x_k at the first), projected onto the present limits so that a
@@ -157,7 +173,7 @@ class MPCA:
         x_k = demand.actuator_state if demand.actuator_state is not None else self.state.state_estimate
         failures = self.state.failures
         g_now, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, failures, x_k[:v.m])
-        changed = self._configure(g_now, lower, upper)
+        self._configure(g_now, lower, upper)
         c = self._configured
         x_r0 = self._reference_start(x_k, c["x_lower"], c["x_upper"])
         reference = target_reference = preview_horizon(demand.y_des, demand.preview, N)
@@ -168,14 +184,16 @@ class MPCA:
 
         preferred = self.target.preferred_input(c["limits"], x_r0, target_reference, v.preferred_rad)
         self.target.update(x_r0, target_reference, preferred)
-        target = self.target_solver.solve(self.target.qp, changed)
+        exact = self.target.unconstrained_solution(preferred) if self._unconstrained_first else None
+        target = self._solve("target", exact)
         if target.status == SolveStatus.FAILED:
             return self._hold(demand, g_now, lower, upper, target.status, target.iterations)
         self.last_target = target
         u_ref, x_ref = self.target.unpack(target.z)
 
         self.tracking.update(x_k - x_r0, x_ref, u_ref)
-        tracking = self.tracking_solver.solve(self.tracking.qp, changed)
+        exact = self.tracking.unconstrained_solution() if self._unconstrained_first else None
+        tracking = self._solve("tracking", exact)
         iterations = target.iterations + tracking.iterations
         status = min(target.status, tracking.status, key=_WORST_FIRST.index)
         if status == SolveStatus.FAILED:
@@ -191,6 +209,16 @@ class MPCA:
             saturation=saturation_flags(command, lower, upper, x_next[v.m:], -model.rate_max_rad_s,
                                         model.rate_max_rad_s),
             status=status, iterations=iterations, method=self.method)
+
+    def _solve(self, stage: str, exact: QPSolution | None) -> QPSolution:
+        """The stage's unconstrained solution where it is the optimum (``exact``), else its back end's answer;
+        matrix values written since the back end last solved go to it with this solve."""
+        if exact is not None:
+            return exact
+        problem, solver = (self.target, self.target_solver) if stage == "target" \
+            else (self.tracking, self.tracking_solver)
+        changed, self._unsent_matrices[stage] = self._unsent_matrices[stage], False
+        return solver.solve(problem.qp, changed)
 
     def _hold(self, demand: Demand, g, lower, upper, status: SolveStatus, iterations: int) -> AllocationResult:
         """No usable solution: hold the last command (within the present limits)."""

@@ -45,6 +45,11 @@ class QuadraticProgram:
         return float(0.5 * z @ pz + self.q @ z)
 
 
+def within(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """lower ≤ values ≤ upper, every entry (ndarray methods: a few µs less than np.all's wrapper per call)."""
+    return bool((values >= lower).all() and (values <= upper).all())
+
+
 class PatternBuilder:
     """Collect dense blocks into a sparse matrix whose pattern keeps every block entry, zeros included.
 

@@ -94,6 +94,9 @@ class MPCASettings:
     # (G − G_used)δ̂ (target.current_effectiveness_reference), so the target sees the present G as eq. 11 does.
     # False: the QPs see G as of the last refresh, each refresh steps the target by up to the refresh change,
     # and the exact inverse answers with 25 Hz chatter (7.8× the surface travel in T1-2; the behaviour before)
+    unconstrained_first: bool = True  # each QP first tries its unconstrained minimiser (paper §III.E), exact and
+    # without an iteration where no constraint is active there (the common step); the back end solves otherwise.
+    # Applies to the allocator's own back ends, not to a solver_factory's (the cvxpy reference solves every QP)
     target: TargetSettings = field(default_factory=TargetSettings)
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     osqp: OsqpSettings = field(default_factory=OsqpSettings)

@@ -77,27 +77,29 @@ from scipy.linalg import cho_factor, cho_solve
 
 from .actuator import ActuatorModel, prediction_matrices
 from .horizon import per_step
-from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
+from .qp import INFINITY, PatternBuilder, QPSolution, QuadraticProgram, RepeatedBlock, within
 from .settings import PreferredInput, TargetSettings
+from mpca.schemas.contract import SolveStatus
 
 
 WELL_CONDITIONED = 1e-6   # smallest/largest Cholesky pivot of KW⁻¹Kᵀ (condition ≤ ~1e12) for the direct solve
 
 
-def weighted_right_inverse(k: np.ndarray, w_inv: np.ndarray) -> np.ndarray:
-    """W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹ for a 0/1 diagonal W⁻¹ (``w_inv``): the minimum-energy input map of u^p, the paper's
+def weighted_right_inverse(k: np.ndarray, w_inv: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹, exact) for a 0/1 diagonal W⁻¹ (``w_inv``): the minimum-energy input map of u^p, the paper's
     weighted pseudo-inverse. By a Cholesky factorisation of KW⁻¹Kᵀ (3N × 3N), a tenth of the cost of an SVD of K,
     which a refresh of G pays (on JSBSim's F-22, every other step); where KW⁻¹Kᵀ is singular (an axis the free
-    surfaces cannot move) or nearly so, the pseudo-inverse W⁻¹(KW⁻¹)⁺, its limit."""
+    surfaces cannot move) or nearly so, the pseudo-inverse W⁻¹(KW⁻¹)⁺, its limit. ``exact``: the first case, in
+    which K u^p meets the preview exactly."""
     kw = k * w_inv
     try:
         factor = cho_factor(kw @ k.T)
         diagonal = np.abs(np.diag(factor[0]))
         if diagonal.min() > WELL_CONDITIONED * diagonal.max():
-            return cho_solve(factor, kw).T
+            return cho_solve(factor, kw).T, True
     except LinAlgError:
         pass
-    return w_inv[:, None] * np.linalg.pinv(kw)
+    return w_inv[:, None] * np.linalg.pinv(kw), False
 
 
 def current_effectiveness_reference(reference: np.ndarray, planned_positions: np.ndarray, g_now: np.ndarray,
@@ -160,7 +162,7 @@ class TargetProblem:
         self._fixed = np.zeros(m, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
-        self._k_pinv = weighted_right_inverse(self._k, np.tile(~self._fixed, N))   # cached with K
+        self._k_pinv, self._k_pinv_exact = weighted_right_inverse(self._k, np.tile(~self._fixed, N))  # with K
         self._hessian.write(qp.P, 2 * (s.output_slack_weight * self._k.T @ self._k + s.input_weight * np.eye(m * N)))
         self._scale = scale
         u_lo, u_hi, x_lo, x_hi = limits
@@ -196,6 +198,26 @@ class TargetProblem:
             return base
         residual = (reference * self._scale).ravel() - self._h @ x_start - self._k @ base.ravel()
         return base + (self._k_pinv @ residual).reshape(self.horizon, -1)
+
+    def unconstrained_solution(self, preferred: np.ndarray) -> QPSolution | None:
+        """The QP's optimum z = [u^p | 0] when no constraint is active there, else None (after :meth:`update`
+        with this ``preferred`` u^p, the minimum-energy one).
+
+        The cost of eq. 12 is zero at u^r = u^p, x^s = 0 when K u^p meets the preview exactly (``MIN_ENERGY``
+        with K W⁻¹Kᵀ well conditioned): that is its unconstrained minimiser (paper §III.E's "unconstrained MPCA
+        problem"). Where u^p lies in the tightened box and its trajectory Phi x^r_0 + Gamma u^p within the
+        tightened state limits (eq. 11, 13 with x^s = 0), no constraint is active and it is the QP's exact
+        optimum, found without an iteration."""
+        if self.settings.preferred_input != PreferredInput.MIN_ENERGY or not self._k_pinv_exact:
+            return None
+        qp, u = self.qp, preferred.ravel()
+        if not within(u, qp.lb[self.r_u:self.r_x], qp.ub[self.r_u:self.r_x]) \
+                or not within(self._gamma @ u, qp.lb[self.r_x:], qp.ub[self.r_x:]):   # Phi x^r_0 is in lb, ub
+            return None
+        z = np.zeros(qp.n)
+        z[self.u0:self.xs0] = u
+        return QPSolution(z=z, y=np.zeros(qp.lb.size), status=SolveStatus.SOLVED, iterations=0,
+                          objective=float(0.5 * qp.q @ z))   # ½zᵀPz + qᵀz = ½qᵀz where Pz = −q
 
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u^r (N, m), x^r_1..x^r_N (N, 2m)) from a solution, the states by eq. 10 from the last x^r_0."""

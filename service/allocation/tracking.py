@@ -35,8 +35,9 @@ from scipy.linalg import solve_discrete_are
 from .actuator import ActuatorModel
 from .effectiveness import axis_scale
 from .horizon import add_dynamics, per_step
-from .qp import INFINITY, PatternBuilder, QuadraticProgram, RepeatedBlock
+from .qp import INFINITY, PatternBuilder, QPSolution, QuadraticProgram, RepeatedBlock, within
 from .settings import TrackingSettings
+from mpca.schemas.contract import SolveStatus
 
 
 def state_weight(g: np.ndarray, model: ActuatorModel, settings: TrackingSettings) -> np.ndarray:
@@ -112,18 +113,63 @@ class TrackingProblem:
                   x_lower: np.ndarray, x_upper: np.ndarray, refresh_terminal: bool = False) -> None:
         """Write what changes only with G (refreshed) or the limits: Q_i, the hard input and soft state limits,
         and Ψ when G moved by more than ``terminal_refresh_change`` since it was last computed or on
-        ``refresh_terminal`` (a failure)."""
+        ``refresh_terminal`` (a failure); then the unconstrained solution's maps for these weights."""
         qp = self.qp
-        self._q_block.write(qp.P, 2 * _state_weight(scale[:, None] * g, self.model, self.settings))
+        q_i = _state_weight(scale[:, None] * g, self.model, self.settings)
+        self._q_block.write(qp.P, 2 * q_i)
         if refresh_terminal or self._needs_new_terminal(g):
-            self._psi_block.write(qp.P, 2 * terminal_weight(g, self.model, self.settings))
+            self._psi = terminal_weight(g, self.model, self.settings)
+            self._psi_block.write(qp.P, 2 * self._psi)
             self._g_terminal = g.copy()
         self._limits = (u_lower, u_upper, x_lower, x_upper)
+        self._free_maps = self._unconstrained_maps(q_i, self._psi)
+
+    def _unconstrained_maps(self, q_i: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(U, X, Y, V) with ū = U x̄_0, x̄ = X x̄_0 the minimiser of eq. 17 subject to eq. 9's model alone, Y x̄_0
+        the model rows' multipliers and x̄_0ᵀ V x̄_0 its cost: the finite-horizon LQ solution by the backward Riccati recursion from S_N = Ψ,
+        S_i = Q_i + AᵀS_{i+1}(A − B K_i), K_i = (R + BᵀS_{i+1}B)⁻¹BᵀS_{i+1}A, ū_i = −K_i x̄_i."""
+        a, b, N = self.model.a, self.model.b, self.horizon
+        r = self.settings.input_weight * np.eye(self.model.m)
+        s, gains = psi, [None] * N
+        for i in reversed(range(N)):
+            bs = b.T @ s
+            gains[i] = np.linalg.solve(r + bs @ b, bs @ a)
+            closed = a - b @ gains[i]
+            s_next, s = s, (q_i if i > 0 else 0.0) + a.T @ s @ closed
+        x, inputs, states = np.eye(a.shape[0]), [], []
+        for gain in gains:
+            inputs.append(-gain @ x)
+            x = a @ x + b @ inputs[-1]
+            states.append(x)
+        # multipliers of the model rows (P z + Aᵀy = 0 on the x̄ columns): y_{N−1} = −2Ψx̄_N,
+        # y_{j−1} = −2Q_i x̄_j + Aᵀy_j
+        costates = [-2 * psi @ states[-1]]
+        for x_j in reversed(states[:-1]):
+            costates.append(-2 * q_i @ x_j + a.T @ costates[-1])
+        return np.vstack(inputs), np.vstack(states), np.vstack(costates[::-1]), 0.5 * (s + s.T)
+
+    def unconstrained_solution(self) -> QPSolution | None:
+        """The QP's exact optimum when no inequality is active at the model-constrained minimiser (after
+        :meth:`update`), else None: ū = U x̄_0, x̄ = X x̄_0, ε = 0 (paper §III.E's "unconstrained MPCA problem"),
+        kept where it meets the hard input limits and the soft state limits without slack. In the closed loop
+        whose actuators match the model, x̄_0 is zero to rounding and so is the answer."""
+        u_map, x_map, y_map, value = self._free_maps
+        qp = self.qp
+        u, x = u_map @ self._x_error, x_map @ self._x_error
+        if not within(u, qp.lb[self.r_u:self.r_xu], qp.ub[self.r_u:self.r_xu]) \
+                or not within(x, qp.lb[self.r_xl:self.r_e], qp.ub[self.r_xu:self.r_xl]):
+            return None
+        z, y = np.zeros(qp.n), np.zeros(qp.lb.size)
+        z[self.u0:self.x0], z[self.x0:self.ep0] = u, x
+        y[self.r_dyn:self.r_u] = y_map @ self._x_error
+        return QPSolution(z=z, y=y, status=SolveStatus.SOLVED, iterations=0,
+                          objective=float(self._x_error @ value @ self._x_error))
 
     def update(self, x_error: np.ndarray, x_reference: np.ndarray, u_reference: np.ndarray) -> None:
         """Write step k's vectors: x̄_0 = x_k − x^r_0, the target x^r_1..x^r_N (N, 2m) and u^r (N, m)."""
         qp, nx, N, m = self.qp, 2 * self.model.m, self.horizon, self.model.m
         u_lower, u_upper, x_lower, x_upper = self._limits
+        self._x_error = x_error
         qp.lb[self.r_dyn:self.r_dyn + nx] = qp.ub[self.r_dyn:self.r_dyn + nx] = self.model.a @ x_error
         np.subtract(u_lower, u_reference, out=per_step(qp.lb, self.r_u, m, N))
         np.subtract(u_upper, u_reference, out=per_step(qp.ub, self.r_u, m, N))
