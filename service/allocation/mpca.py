@@ -11,6 +11,11 @@ Each step runs a fixed pipeline:
 5. carry x^r_1 as the next step's x^r_0 (eq. 10), the target's positions as the next step's plan δ̂, and predict
    x_{k+1} for the next step's estimate.
 
+Each QP first tries its unconstrained minimiser (``unconstrained_solution`` of each builder; paper §III.E): where
+no constraint is active there it is the exact optimum and the back end is not called
+(``MPCASettings.unconstrained_first``). A G that has moved past the refresh change is written into the matrices by
+:meth:`MPCA.prepare` after the step (or at the start of the next), not during the step that noticed it.
+
 Both QPs are built once and updated; each has its own back end (OSQP by default, or the cvxpy reference). The
 tracking QP may instead go to Lemke's method on its LCP form (paper §III.E, ``lcp.py``):
 ``MPCASettings.tracking_solver = "lcp"``; the target QP stays on OSQP.
