@@ -9,7 +9,10 @@ round:
    cost, reported apart), then runs the same jobs through the campaign's own path (``execute.run_jobs`` storing
    each row in a DuckDB file): overhead per run = (wall − Σ in-process times) / runs, and, against the tasks' own
    times, (wall − Σ task times) / runs;
-3. the same with 2 workers: speed-up = wall(1 worker) / wall(2 workers);
+3. the same with 2 workers: speed-up = wall(1 worker) / wall(2 workers). The two are timed in the order
+   1, 2, 2, 1 workers on the first half of the jobs, then the second (each sum covers every job once): this VM's
+   speed drifts by tens of per cent within minutes, and run one after the other, the two walls measured the
+   drift as much as the workers (1.64-2.69× in one set of rounds, above the 2× two cores can give);
 4. as a control, the same jobs on 2 plain processes (``concurrent.futures``, warm): what this machine gives two
    processes right now, with no Ray at all (on a busy machine the speed-up cannot exceed it).
 
@@ -85,33 +88,48 @@ def _plain_processes(jobs: list[Job], vehicle, name: str, workers: int) -> float
         return time.perf_counter() - start
 
 
+def _sum(halves: list[dict]) -> dict:
+    return {key: sum(h[key] for h in halves) for key in halves[0]}
+
+
 def _round(jobs: list[Job], vehicle, name: str, folder: Path) -> dict:
+    """One round: in-process, then 1 and 2 workers in the order 1, 2, 2, 1 (the first half of the jobs, then the
+    second), so that a drift of the machine's speed during the round weighs on both alike, then 2 plain processes."""
     serial = _serial(jobs, vehicle, name)
-    one = _on_ray(jobs, vehicle, name, 1, folder)
-    two = _on_ray(jobs, vehicle, name, 2, folder)
+    half = len(jobs) // 2
+    first, second = jobs[:half], jobs[half:]
+    one_a = _on_ray(first, vehicle, name, 1, folder)
+    two_a = _on_ray(first, vehicle, name, 2, folder)
+    two_b = _on_ray(second, vehicle, name, 2, folder)
+    one_b = _on_ray(second, vehicle, name, 1, folder)
+    one, two = _sum([one_a, one_b]), _sum([two_a, two_b])
     plain = _plain_processes(jobs, vehicle, name, 2)
     n = len(jobs)
     return {"runs": n, "per_run_s": serial / n, "serial_s": serial, "one_worker": one, "two_workers": two,
             "overhead_per_run_s": (one["wall_s"] - serial) / n,
             "overhead_vs_tasks_per_run_s": (one["wall_s"] - one["task_sum_s"]) / n,
             "overhead_pct": 100.0 * (one["wall_s"] - serial) / serial,
-            "speed_up": one["wall_s"] / two["wall_s"], "plain_two_processes_s": plain,
-            "plain_speed_up": serial / plain, "load_1min": os.getloadavg()[0]}
+            "speed_up": one["wall_s"] / two["wall_s"],
+            "speed_up_halves": [one_a["wall_s"] / two_a["wall_s"], one_b["wall_s"] / two_b["wall_s"]],
+            "plain_two_processes_s": plain, "plain_speed_up": serial / plain, "load_1min": os.getloadavg()[0]}
 
 
 def _line(r: dict) -> str:
     return (f"{r['runs']} runs: {r['per_run_s']:.3f} s per run in-process; 1 worker {r['one_worker']['wall_s']:.2f} s "
             f"(overhead {1e3 * r['overhead_per_run_s']:+.1f} ms per run = {r['overhead_pct']:+.1f} %, "
             f"{1e3 * r['overhead_vs_tasks_per_run_s']:+.1f} ms against the tasks' own times); 2 workers "
-            f"{r['two_workers']['wall_s']:.2f} s: speed-up {r['speed_up']:.2f}x (2 plain processes: "
+            f"{r['two_workers']['wall_s']:.2f} s: speed-up {r['speed_up']:.2f}x (halves "
+            f"{r['speed_up_halves'][0]:.2f}, {r['speed_up_halves'][1]:.2f}; 2 plain processes: "
             f"{r['plain_speed_up']:.2f}x); ray.init "
-            f"{r['one_worker']['init_s']:.1f} s, warm-up {r['one_worker']['warm_up_s']:.1f} s; load {r['load_1min']:.2f}")
+            f"{r['one_worker']['init_s']:.1f} s, warm-up {r['one_worker']['warm_up_s']:.1f} s (two starts); "
+            f"load {r['load_1min']:.2f}")
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--campaign", type=Path, default=ROOT / "schemas" / "campaigns" / "example.toml")
-    parser.add_argument("--cases", type=int, default=12, help="the first K cases (each with every allocator)")
+    parser.add_argument("--cases", type=int, default=12,
+                        help="the first K cases (each with every allocator; default: %(default)s)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
