@@ -24,7 +24,8 @@ VEHICLE = load_vehicle().with_actuators(0.7, {"wing": 12.0, "tail": 8.0, "body":
 G = VEHICLE.effectiveness()
 M = VEHICLE.m
 NAMES = [s.name for s in VEHICLE.surfaces]
-BEFORE = MPCASettings(effectiveness_drift_correction=False)
+BEFORE = MPCASettings(effectiveness_drift_correction=False, effectiveness_refresh_change=1e-3)   # as it was
+FINE_REFRESH = MPCASettings(effectiveness_refresh_change=1e-3)   # the correction on, refreshes as frequent
 
 
 # ---- the measures ---------------------------------------------------------------------------------------------------
@@ -91,7 +92,7 @@ def fly_drifting_effectiveness(settings: MPCASettings, steps: int = 300) -> dict
 
 
 def test_refreshing_the_matrices_does_not_ring_the_target():
-    before, after = fly_drifting_effectiveness(BEFORE), fly_drifting_effectiveness(MPCASettings())
+    before, after = fly_drifting_effectiveness(BEFORE), fly_drifting_effectiveness(FINE_REFRESH)
     assert before["travel_ratio"] > 5 and before["reversal_share"] > 0.1    # each refresh rings at 25 Hz
     assert after["travel_ratio"] < 1.5 and after["reversal_share"] == 0.0
 

@@ -21,7 +21,8 @@ Outputs:
   ``yaw_max``, ``unstable`` — rates in rad/s, MSE in (rad/s)² — plus ``wall_s``, ``steps``, compute times, the
   solver/saturation diagnostics and ``chatter``, the command smoothness of ``mpca.sim_client.chatter``); a run that raised
   has ``{"error": "..."}`` instead. With ``--plots``, the ``--command-plots`` cases also have ``mpca_before``: MPCA
-  with ``effectiveness_drift_correction`` off, the behaviour before it (the "before" of the command plots).
+  with ``effectiveness_drift_correction`` off and the 0.1 % refresh of then, the behaviour before it (the "before"
+  of the command plots).
 * ``--md``: Markdown, one table per paper table: our pitch-rate MSE and max error for both allocators, the paper's,
   the MOIC/MPCA ratios (ours and the paper's) and the command travel / surface travel of both, side by side; a table
   of the command smoothness (MPCA and MOIC side by side); a table of the other numbers (roll/yaw, compute time, wall
@@ -69,7 +70,7 @@ PROG = "reproduce_tables"
 METHODS = METHOD_LABELS  # MPCA first: the longer runs start first, which balances the pool
 PEERS = ("pinv", "wls")                    # static peers of MOIC: extra columns, no targets
 BEFORE = "mpca_before"                     # MPCA as before the G-drift correction: the command plots' "before"
-VARIANTS = {BEFORE: ("mpca", MPCASettings(effectiveness_drift_correction=False))}
+VARIANTS = {BEFORE: ("mpca", MPCASettings(effectiveness_drift_correction=False, effectiveness_refresh_change=1e-3))}
 COMMAND_PLOT_CASES = ("T1-2", "T2-6")
 TAIL_RATIO_TARGET = 10.0
 TRAVEL_RATIO_TARGET = 1.5       # command travel / surface travel, overall

@@ -87,9 +87,11 @@ class MPCASettings:
 
     horizon: int = HORIZON_STEPS           # N (paper §IV)
     dt_s: float = SAMPLE_PERIOD_S          # T_s (paper §IV)
-    effectiveness_refresh_change: float = 1e-3  # refresh the QP matrices when ‖G − G_used‖/‖G_used‖ exceeds this
-    # (G moves ~1e-5 per step in the closed loop, measured: the matrices refresh every ~100 steps, and a
-    # refactorisation is the largest single cost of a step. The unallocated acceleration uses the current G.)
+    effectiveness_refresh_change: float = 1e-2  # refresh the QP matrices when ‖G − G_used‖/‖G_used‖ exceeds this
+    # (1 %: the drift correction below meets the preview through the present G in between, so a coarse refresh
+    # costs nothing measurable: 1e-3 → 1e-2 left the pitch-rate MSE of T1-2, T2-2, T2-6 unchanged to 4 digits and
+    # the F-22's +0.6 %, and cut the F-22's refreshes from 651 to 111 in 1500 steps (its identified G is noisy),
+    # each ~1.5 ms here. 1e-3 was the value before the correction. The unallocated acceleration uses the current G.)
     effectiveness_drift_correction: bool = True  # between refreshes, the target's preview is corrected by
     # (G − G_used)δ̂ (target.current_effectiveness_reference), so the target sees the present G as eq. 11 does.
     # False: the QPs see G as of the last refresh, each refresh steps the target by up to the refresh change,

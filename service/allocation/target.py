@@ -37,8 +37,8 @@ Readings of the paper:
   a ridge compromise (target output residual p50 2.9e-3 rad of coordinated deflection in T2-1, 7e-8 nominal)
   that cost 3.7× the nominal pitch-rate MSE with the right flap locked (8.1e-8 against 2.1e-8).
 - G between matrix refreshes (eq. 10-11 hold C_k = G(θ_k) C_act): K and H are rewritten only when G moves by
-  more than ``MPCASettings.effectiveness_refresh_change`` (0.1 %), so between refreshes they hold an older
-  G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
+  more than ``MPCASettings.effectiveness_refresh_change`` (1 %; 0.1 % when the chatter below was measured), so
+  between refreshes they hold an older G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
   r_i − (G(θ_k) − G_used) δ̂_i, with δ̂ the last plan's positions, so the target meets the preview through
   the present G to first order, as the paper's K_k does, and a refresh no longer steps the model.
 
@@ -108,7 +108,7 @@ def current_effectiveness_reference(reference: np.ndarray, planned_positions: np
     ``reference`` (eq. 10-11 with C_k = G(θ_k) C_act): r_i − (G(θ_k) − G_used) δ̂_i, i = 1..N (N, 3).
 
     Exact to first order in the drift: G(θ_k)δ_i = G_used δ_i + (G(θ_k) − G_used)(δ̂_i + (δ_i − δ̂_i)), and the
-    term left out is (≤ 0.1 %) × (how far the new plan moves from the last). ``planned_positions`` δ̂ (N, m):
+    term left out is (≤ the refresh change, 1 %) × (how far the new plan moves from the last). ``planned_positions`` δ̂ (N, m):
     the last target's positions shifted one step (its last held), or x^r_0's where there is no plan yet."""
     return reference - planned_positions @ (g_now - g_used).T
 
