@@ -187,8 +187,7 @@ class MPCA:
             plan = np.broadcast_to(x_r0[:v.m], (N, v.m)) if plan is None else plan
             target_reference = current_effectiveness_reference(reference, plan, g_now, c["g"])
 
-        preferred = self.target.preferred_input(c["limits"], x_r0, target_reference, v.preferred_rad)
-        self.target.update(x_r0, target_reference, preferred)
+        preferred = self.target.update(x_r0, target_reference, c["limits"], v.preferred_rad)
         exact = self.target.unconstrained_solution(preferred) if self._unconstrained_first else None
         target = self._solve("target", exact)
         if target.status == SolveStatus.FAILED:

@@ -142,7 +142,7 @@ class TargetProblem:
                                    ub=np.full(rows, INFINITY))
         self._k = self._h = None     # K = S_y C̄ Gamma, H = S_y C̄ Phi for the G in use
         self._fixed = np.zeros(m, dtype=bool)   # surfaces that no longer follow commands (configure)
-        self._x_start = np.zeros(nx)
+        self._free = np.zeros(nx * N)   # Phi x^r_0 of the last update
 
     def tightened_limits(self, u_lower: np.ndarray, u_upper: np.ndarray):
         """(u_lo, u_hi, x_lo, x_hi) after the Δ of eq. 13, for the given (failure-adjusted) position limits."""
@@ -170,20 +170,21 @@ class TargetProblem:
         per_step(qp.ub, self.r_u, m, N)[:] = u_hi
         self._x_lo, self._x_hi = np.tile(x_lo, N), np.tile(x_hi, N)
 
-    def update(self, x_start: np.ndarray, reference: np.ndarray, preferred: np.ndarray) -> None:
-        """Write step k's vectors: x^r_0, the preview r_{k+1..k+N} (N, 3) and u^p (N, m)."""
+    def update(self, x_start: np.ndarray, reference: np.ndarray, limits: tuple, preferred_rad: np.ndarray) -> np.ndarray:
+        """Write step k's vectors from x^r_0 and the preview r_{k+1..k+N} (N, 3), after :meth:`configure` with
+        these tightened ``limits``; returns the u^p (N, m) of eq. 12 it used (:meth:`preferred_input`)."""
         qp, s = self.qp, self.settings
-        self._x_start = x_start
+        self._free = self._phi @ x_start
         residual = (reference * self._scale).ravel() - self._h @ x_start       # S_y r_k of eq. 11
+        preferred = self.preferred_input(limits, residual, preferred_rad)
         qp.q[self.u0:self.xs0] = -2 * (s.output_slack_weight * self._k.T @ residual
                                        + s.input_weight * preferred.ravel())
-        free = self._phi @ x_start
-        np.subtract(self._x_lo, free, out=qp.lb[self.r_x:])
-        np.subtract(self._x_hi, free, out=qp.ub[self.r_x:])
+        np.subtract(self._x_lo, self._free, out=qp.lb[self.r_x:])
+        np.subtract(self._x_hi, self._free, out=qp.ub[self.r_x:])
+        return preferred
 
-    def preferred_input(self, limits: tuple, x_start: np.ndarray, reference: np.ndarray,
-                        preferred_rad: np.ndarray) -> np.ndarray:
-        """u^p (N, m) of eq. 12, after :meth:`configure`.
+    def preferred_input(self, limits: tuple, residual: np.ndarray, preferred_rad: np.ndarray) -> np.ndarray:
+        """u^p (N, m) of eq. 12 for the scaled preview residual r_k = S_y r − H x^r_0 (eq. 11).
 
         ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input taken about the preferred
         deflections u_0, u^p = u_0 + W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹(r_k − K u_0), W⁻¹ = diag(1 healthy, 0 locked or floating):
@@ -196,8 +197,7 @@ class TargetProblem:
         base = np.broadcast_to(u_0, (self.horizon, preferred_rad.size))
         if self.settings.preferred_input == PreferredInput.PREFERRED:
             return base
-        residual = (reference * self._scale).ravel() - self._h @ x_start - self._k @ base.ravel()
-        return base + (self._k_pinv @ residual).reshape(self.horizon, -1)
+        return base + (self._k_pinv @ (residual - self._k @ base.ravel())).reshape(self.horizon, -1)
 
     def unconstrained_solution(self, preferred: np.ndarray) -> QPSolution | None:
         """The QP's optimum z = [u^p | 0] when no constraint is active there, else None (after :meth:`update`
@@ -223,4 +223,4 @@ class TargetProblem:
         """(u^r (N, m), x^r_1..x^r_N (N, 2m)) from a solution, the states by eq. 10 from the last x^r_0."""
         N, m = self.horizon, self.model.m
         u = z[self.u0:self.xs0]
-        return u.reshape(N, m), (self._phi @ self._x_start + self._gamma @ u).reshape(N, 2 * m)
+        return u.reshape(N, m), (self._free + self._gamma @ u).reshape(N, 2 * m)
