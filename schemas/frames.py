@@ -35,6 +35,9 @@ def _layout(cls) -> tuple:
 
 
 _LAYOUTS = {i: _layout(mav.mavlink_map[i]) for i in FAST_IDS}
+# per field, in the constructor's order: (name, index or slice of its values in the unpacked tuple)
+_KEYS = {i: tuple((name, start if count == 1 else slice(start, start + count))
+                  for name, (start, count) in zip(mav.mavlink_map[i].fieldnames, _LAYOUTS[i])) for i in FAST_IDS}
 
 
 def _crc(body: bytes, crc_extra: int) -> int:
@@ -52,14 +55,20 @@ def _flat(cls, fields) -> list:
     return values
 
 
+def frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
+    """One unsigned MAVLink 2 frame of message ``msg_id`` with its full-size ``payload`` (the generated
+    ``unpacker``'s layout): byte for byte what pymavlink's ``pack`` makes."""
+    payload = payload.rstrip(b"\x00") or b"\x00"
+    body = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq & 0xFF, sysid, compid, msg_id & 0xFFFF,
+                        msg_id >> 16) + payload
+    return body + _CRC.pack(_crc(memoryview(body)[1:], mav.mavlink_map[msg_id].crc_extra))
+
+
 def pack_fields(msg_id: int, fields, seq: int, sysid: int, compid: int) -> bytes:
     """One unsigned MAVLink 2 frame of message ``msg_id`` with ``fields`` (name -> value, sequences for arrays,
     as the generated constructor takes them): byte for byte what pymavlink's ``pack`` makes."""
     cls = mav.mavlink_map[msg_id]
-    payload = cls.unpacker.pack(*_flat(cls, fields)).rstrip(b"\x00") or b"\x00"
-    body = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq & 0xFF, sysid, compid, msg_id & 0xFFFF,
-                        msg_id >> 16) + payload
-    return body + _CRC.pack(_crc(memoryview(body)[1:], cls.crc_extra))
+    return frame(msg_id, cls.unpacker.pack(*_flat(cls, fields)), seq, sysid, compid)
 
 
 def pack(message, seq: int, sysid: int, compid: int) -> bytes:
@@ -111,10 +120,8 @@ def _frame_bytes(data: bytes):
 
 def record(msg_id: int, payload: bytes) -> dict:
     """The fields of one full-size payload by name: numbers, and tuples for arrays (pymavlink's values)."""
-    cls = mav.mavlink_map[msg_id]
-    values = cls.unpacker.unpack(payload)
-    return {name: values[start] if count == 1 else values[start:start + count]
-            for name, (start, count) in zip(cls.fieldnames, _LAYOUTS[msg_id])}
+    values = mav.mavlink_map[msg_id].unpacker.unpack(payload)
+    return {name: values[key] for name, key in _KEYS[msg_id]}
 
 
 def record_of(message) -> dict:

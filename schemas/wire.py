@@ -157,24 +157,33 @@ def _allocator_frame(message, seq: int) -> bytes:
 
 
 def _check_uint(name: str, value: int, bits: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 0 <= value < (1 << bits):
+    if type(value) is not int and (isinstance(value, bool) or not isinstance(value, (int, np.integer))) \
+            or not 0 <= value < (1 << bits):
         raise ValueError(f"{name} must be an integer in [0, 2**{bits}), got {value!r}")
     return int(value)
 
 
-def _f32(values, shape: tuple[int, ...], name: str) -> np.ndarray:
+def _shaped(values, shape: tuple[int, ...], name: str) -> np.ndarray:
     arr = np.asarray(values, dtype=np.float64)
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    with np.errstate(over="ignore"):
-        return arr.astype(np.float32)
+    return arr
 
 
-def _padded(arr: np.ndarray, rows: int, cols: int) -> list[float]:
-    """``arr`` (r, c) zero-padded to (rows, cols), row-major, as Python floats."""
-    out = np.zeros((rows, cols), dtype=np.float32)
-    out[: arr.shape[0], : arr.shape[1]] = arr
-    return out.ravel().tolist()
+def _f32(values, shape: tuple[int, ...], name: str) -> np.ndarray:
+    with np.errstate(over="ignore", invalid="ignore"):   # beyond float32: ±inf; a signalling NaN: quiet
+        return _shaped(values, shape, name).astype(np.float32)
+
+
+def _payload(msg_id: int, head: tuple, floats: list, tail: tuple) -> bytes:
+    """The full-size payload of a step-path message from its values in wire order: the integers before its float
+    fields, the floats (Python floats), the integers after. ``struct`` rounds to float32 as numpy's cast does; a
+    value it cannot pack (beyond float32's range) is sent as that cast makes it (±inf)."""
+    pack = mav.mavlink_map[msg_id].unpacker.pack
+    try:
+        return pack(*head, *floats, *tail)
+    except OverflowError:
+        return pack(*head, *_f32(floats, (len(floats),), "floats").tolist(), *tail)
 
 
 def _expect(message: MAVLinkMessage, msg_id: int) -> None:
@@ -231,24 +240,23 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
     if g.ndim != 2 or g.shape[0] != AXES or not 1 <= g.shape[1] <= MAX_SURFACES:
         raise ValueError(f"effectiveness must be (3, m) with 1 <= m <= {MAX_SURFACES}, got {g.shape}")
     m = g.shape[1]
-    g32 = _f32(g, (AXES, m), "effectiveness")
-    y32 = _f32(demand.y_des, (AXES,), "y_des")
-    th32 = _f32(theta, (3,), "theta")
+    y_des = _shaped(demand.y_des, (AXES,), "y_des")
+    theta = _shaped(theta, (3,), "theta")
     preview = np.zeros((0, AXES)) if demand.preview is None else np.asarray(demand.preview, dtype=np.float64)
     if preview.ndim != 2 or preview.shape[1] != AXES or preview.shape[0] > MAX_PREVIEW_STEPS:
         raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW_STEPS}, got {preview.shape}")
-    p32 = _f32(preview, preview.shape, "preview")
-    flags = (DemandFlags.NEW_RUN if new_run else DemandFlags.NONE) | (DemandFlags.LOCKSTEP if lockstep else 0)
-    parts = [_sim_frame(mav.MAVLink_mpca_effectiveness_message(t_us, run, seq, m, th32.tolist(),
-                                                               _padded(g32, AXES, MAX_SURFACES)), seq)]
-    if demand.actuator_state is not None:
-        x32 = _f32(demand.actuator_state, (2 * m,), "actuator_state")
-        position, rate = _padded(x32[None, :m], 1, MAX_SURFACES), _padded(x32[None, m:], 1, MAX_SURFACES)
-        parts.append(_sim_frame(mav.MAVLink_mpca_actuator_state_message(t_us, run, seq, m, position, rate), seq))
-        flags |= DemandFlags.HAS_ACTUATOR_STATE
-    parts.append(_sim_frame(mav.MAVLink_mpca_demand_message(t_us, run, seq, int(flags), p32.shape[0], y32.tolist(),
-                                                            _padded(p32, MAX_PREVIEW_STEPS, AXES), mask), seq))
-    return b"".join(parts)
+    state = None if demand.actuator_state is None else _shaped(demand.actuator_state, (2 * m,), "actuator_state")
+    flags = (_NEW_RUN if new_run else 0) | (_LOCKSTEP if lockstep else 0) | (_HAS_STATE if state is not None else 0)
+    pad = [0.0] * (MAX_SURFACES - m)
+    stamp = (t_us, run, seq)   # each message: (id, its floats in wire order, the integers after them)
+    parts = [(mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, theta.tolist() + [v for row in g.tolist() for v in row + pad], (m,))]
+    if state is not None:
+        values = state.tolist()
+        parts.append((mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE, values[:m] + pad + values[m:] + pad, (m,)))
+    parts.append((mav.MAVLINK_MSG_ID_MPCA_DEMAND, y_des.tolist() + preview.ravel().tolist()
+                  + [0.0] * (AXES * MAX_PREVIEW_STEPS - preview.size), (flags, preview.shape[0], mask)))
+    return b"".join(frames.frame(msg_id, _payload(msg_id, stamp, floats, tail), seq, SIM_SYSID, SIM_COMPID)
+                    for msg_id, floats, tail in parts)
 
 
 _DEMAND_FLAGS_ALL = sum(int(flag) for flag in DemandFlags)
@@ -327,6 +335,7 @@ def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
 
 
 def _demand(bundle: dict, m: int) -> DemandPacket:
+    """The checks of the module docstring, in its order, on a bundle of records (``frames.record``)."""
     eff, act, dem = _bundle_parts(bundle)
     for msg_id, part in ((mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, eff), (mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE, act)):
         if part is not None and part["surface_count"] != m:
@@ -335,20 +344,18 @@ def _demand(bundle: dict, m: int) -> DemandPacket:
     n = dem["preview_count"]
     if n > MAX_PREVIEW_STEPS:
         raise WireError(RejectCause.BAD_DIMENSION, f"preview_count = {n} > {MAX_PREVIEW_STEPS}")
-    _finite("theta", eff["theta"])
-    _finite("effectiveness", eff["effectiveness"])
-    _finite("y_des", dem["y_des"])
-    _finite("preview", dem["preview"])
-    if act is not None:
-        _finite("actuator position", act["position"])
-        _finite("actuator rate", act["rate"])
+    state = () if act is None else act["position"] + act["rate"]
+    if not all(map(math.isfinite, eff["theta"] + eff["effectiveness"] + dem["y_des"] + dem["preview"] + state)):
+        for name, values in (("theta", eff["theta"]), ("effectiveness", eff["effectiveness"]), ("y_des", dem["y_des"]),
+                             ("preview", dem["preview"]), ("actuator position", state[:MAX_SURFACES]),
+                             ("actuator rate", state[MAX_SURFACES:])):
+            _finite(name, values)   # which one, in this order
     g = eff["effectiveness"]
     if any(any(g[row * MAX_SURFACES + m:(row + 1) * MAX_SURFACES]) for row in range(AXES)):
         raise WireError(RejectCause.BAD_DIMENSION, f"effectiveness columns {m}..7 must be 0 (wrong stride?)")
     _zero_padding("preview", dem["preview"], AXES * n)
     if dem["failure_mask"] >> m:
         raise WireError(RejectCause.UNKNOWN_SURFACE, f"failure_mask 0x{dem['failure_mask']:02x} names a surface >= {m}")
-    state = ()
     if act is not None:
         _zero_padding("actuator position", act["position"], m)
         _zero_padding("actuator rate", act["rate"], m)
@@ -360,7 +367,7 @@ def _demand(bundle: dict, m: int) -> DemandPacket:
                     actuator_state=values[cut + AXES * n:] if act is not None else None, sequence=dem["sequence"])
     flags = dem["flags"]
     return DemandPacket(run_id=dem["run_id"], sequence=dem["sequence"], time_usec=dem["time_usec"],
-                        new_run=bool(flags & _NEW_RUN), theta=tuple(eff["theta"]), demand=demand,
+                        new_run=bool(flags & _NEW_RUN), theta=eff["theta"], demand=demand,
                         lockstep=bool(flags & _LOCKSTEP), failure_mask=dem["failure_mask"])
 
 
@@ -431,27 +438,28 @@ class CommandsReport:
 
 def encode_commands(report: CommandsReport) -> bytes:
     """One MPCA_SURFACE_COMMANDS frame (sent by the allocator): after every answered demand, so it is written
-    straight into the frame (``frames.pack_fields``) with only the checks the wire needs."""
-    command = [float(v) for v in report.command_rad]
-    m = len(command)
-    if not 1 <= m <= MAX_SURFACES:
+    straight into its payload (``_payload``) with only the checks the wire needs."""
+    command = np.asarray(report.command_rad, dtype=np.float64)
+    m = command.size
+    if command.ndim != 1 or not 1 <= m <= MAX_SURFACES:
         raise ValueError(f"command_rad must be (m,) with 1 <= m <= {MAX_SURFACES}, got {m} values")
-    saturation = [int(s) for s in report.saturation]
+    saturation = report.saturation
+    saturation = [int(s) for s in (saturation.tolist() if isinstance(saturation, np.ndarray) else saturation)]
     if len(saturation) != m or not all(0 <= s <= 15 for s in saturation):
         raise ValueError(f"saturation must be (m,) = ({m},) of Saturation bits 0..15, got {saturation!r}")
-    unallocated = [float(v) for v in report.unallocated]
-    if len(unallocated) != AXES:
-        raise ValueError(f"unallocated must have shape ({AXES},), got {len(unallocated)} values")
+    unallocated = np.asarray(report.unallocated, dtype=np.float64)
+    if unallocated.shape != (AXES,):
+        raise ValueError(f"unallocated must have shape ({AXES},), got {unallocated.size} values")
     seq = _check_uint("sequence", report.sequence, 32)
-    fields = {"time_usec": _check_uint("time_usec", report.time_usec, 64),
-              "run_id": _check_uint("run_id", report.run_id, 32), "sequence": seq, "surface_count": m,
-              "command": _float32(command) + [0.0] * (MAX_SURFACES - m), "unallocated": _float32(unallocated),
-              "saturation": saturation + [0] * (MAX_SURFACES - m), "method": int(Method(report.method)),
-              "status_flags": _check_uint("status_flags", int(report.status_flags), 16),
-              "iterations": _check_uint("iterations", report.iterations, 16),
-              "compute_time_us": _check_uint("compute_time_us", report.compute_time_us, 32)}
-    return frames.pack_fields(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS, fields, seq, ALLOCATOR_SYSID,
-                              ALLOCATOR_COMPID)
+    head = (_check_uint("time_usec", report.time_usec, 64), _check_uint("run_id", report.run_id, 32), seq)
+    method = int(Method(report.method))
+    tail = (_check_uint("compute_time_us", report.compute_time_us, 32),
+            _check_uint("status_flags", int(report.status_flags), 16),
+            _check_uint("iterations", report.iterations, 16), m, *saturation, *[0] * (MAX_SURFACES - m), method)
+    floats = _float32(command.tolist()) + [0.0] * (MAX_SURFACES - m) + _float32(unallocated.tolist())
+    return frames.frame(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS,
+                        _payload(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS, head, floats, tail), seq,
+                        ALLOCATOR_SYSID, ALLOCATOR_COMPID)
 
 
 def _float32(values: list[float]) -> list[float]:
@@ -469,26 +477,39 @@ def decode_commands(message: MAVLinkMessage, m: int | None = None) -> CommandsRe
     OTHER (not that message, unknown method, flag or saturation bits).
     """
     _expect(message, mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS)
-    count = message.surface_count
+    return _commands(frames.record_of(message), m)
+
+
+def decode_commands_packet(data: bytes, m: int | None = None) -> CommandsReport:
+    """:func:`decode_commands` of the first message of :func:`parse_packet` of ``data``, with the same verdicts,
+    reading a well-formed answer straight from its bytes (``frames.split``): the simulator's path for every answer."""
+    parts = frames.split(bytes(data))
+    if parts is None or parts[0][0] != mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS:
+        return decode_commands(parse_packet(data)[0], m)
+    return _commands(frames.record(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS, parts[0][2]), m)
+
+
+def _commands(rec: dict, m: int | None) -> CommandsReport:
+    count = rec["surface_count"]
     if not 1 <= count <= MAX_SURFACES or (m is not None and count != _check_m(m)):
         raise WireError(RejectCause.BAD_DIMENSION, f"surface_count = {count}" + (f", the vehicle has {m}" if m else ""))
-    _finite("command", message.command)
-    _finite("unallocated", message.unallocated)
-    _zero_padding("command", message.command, count)
-    _zero_padding("saturation", message.saturation, count)
+    _finite("command", rec["command"])
+    _finite("unallocated", rec["unallocated"])
+    _zero_padding("command", rec["command"], count)
+    _zero_padding("saturation", rec["saturation"], count)
     try:
-        method = Method(message.method)
+        method = Method(rec["method"])
     except ValueError:
-        raise WireError(RejectCause.OTHER, f"unknown method {message.method}") from None
-    if message.status_flags & ~_STATUS_FLAGS_ALL or any(s > 15 for s in message.saturation):
-        raise WireError(RejectCause.OTHER, f"unknown status flag or saturation bits: 0x{message.status_flags:04x}, "
-                                           f"{list(message.saturation)}")
-    return CommandsReport(time_usec=message.time_usec, run_id=message.run_id, sequence=message.sequence,
-                          command_rad=np.array(message.command[:count], dtype=np.float64),
-                          unallocated=np.array(message.unallocated, dtype=np.float64),
-                          saturation=np.array(message.saturation[:count], dtype=np.uint8), method=method,
-                          status_flags=StatusFlags(message.status_flags), iterations=message.iterations,
-                          compute_time_us=message.compute_time_us)
+        raise WireError(RejectCause.OTHER, f"unknown method {rec['method']}") from None
+    if rec["status_flags"] & ~_STATUS_FLAGS_ALL or any(s > 15 for s in rec["saturation"]):
+        raise WireError(RejectCause.OTHER, f"unknown status flag or saturation bits: 0x{rec['status_flags']:04x}, "
+                                           f"{list(rec['saturation'])}")
+    return CommandsReport(time_usec=rec["time_usec"], run_id=rec["run_id"], sequence=rec["sequence"],
+                          command_rad=np.array(rec["command"][:count], dtype=np.float64),
+                          unallocated=np.array(rec["unallocated"], dtype=np.float64),
+                          saturation=np.array(rec["saturation"][:count], dtype=np.uint8), method=method,
+                          status_flags=StatusFlags(rec["status_flags"]), iterations=rec["iterations"],
+                          compute_time_us=rec["compute_time_us"])
 
 
 # ---------------------------------------------------------------------------------------------- status

@@ -2,6 +2,8 @@
 messages in, and pymavlink's verdict wherever the fast path steps aside."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -101,3 +103,159 @@ def test_the_fast_demand_decoder_equals_the_general_one_bit_for_bit():
         for name in ("y_des", "effectiveness", "preview", "actuator_state"):
             a, b = getattr(fast.demand, name), getattr(slow.demand, name)
             assert (a is None and b is None) or (a.dtype == b.dtype == np.float64 and np.array_equal(a, b))
+
+
+# ------------------------------------------------------------------ the step path's encoders and answer decoder
+
+F32_MAX = float(np.finfo(np.float32).max)
+# NaN (quiet, signalling, negative), infinities, beyond float32 (-> inf), just beyond F32_MAX yet rounding to it
+# in numpy's cast, the smallest subnormal, -0.0
+ODD = np.array([np.nan, -np.nan, np.frombuffer(b"\x01\x00\x00\x00\x00\x00\xf0\x7f", "<f8")[0], np.inf, -np.inf,
+                1e39, -3.5e38, F32_MAX * (1 + 2**-30), -F32_MAX, 1e-45, -0.0])
+
+
+def odd(shape) -> np.ndarray:
+    """Normal values with, now and then, the ODD ones in random places."""
+    values = RNG.normal(0, 10, shape)
+    hits = RNG.random(shape) < 0.15
+    values[hits] = RNG.choice(ODD, int(hits.sum()))
+    return values
+
+
+def f32_list(values, size: int) -> list:
+    """``values`` cast to float32 by numpy, flattened and zero-padded to ``size``, as Python floats."""
+    out = np.zeros(size, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):   # beyond float32: inf; a signalling NaN: quiet
+        flat = np.asarray(values, np.float64).astype(np.float32).ravel()
+    out[:flat.size] = flat
+    return out.tolist()
+
+
+def reference_bundle(d: Demand, run_id: int, seq: int, time_usec: int, theta, flags: int, mask: int) -> bytes:
+    """The demand bundle as pymavlink's message objects pack it (values cast to float32 by numpy first)."""
+    m = d.effectiveness.shape[1]
+    g = np.zeros((3, 8))
+    g[:, :m] = d.effectiveness
+    frames_ = [mav.MAVLink_mpca_effectiveness_message(time_usec, run_id, seq, m, f32_list(theta, 3), f32_list(g, 24))]
+    if d.actuator_state is not None:
+        frames_.append(mav.MAVLink_mpca_actuator_state_message(time_usec, run_id, seq, m,
+                                                               f32_list(d.actuator_state[:m], 8),
+                                                               f32_list(d.actuator_state[m:], 8)))
+    n = 0 if d.preview is None else len(d.preview)
+    frames_.append(mav.MAVLink_mpca_demand_message(time_usec, run_id, seq, flags, n, f32_list(d.y_des, 3),
+                                                   f32_list(d.preview if n else [], 30), mask))
+    return b"".join(pymavlink_pack(f, seq % 256, wire.SIM_SYSID, wire.SIM_COMPID) for f in frames_)
+
+
+def test_the_demand_encoder_writes_pymavlinks_bytes_for_any_values():
+    for _ in range(300):
+        m, n, state = int(RNG.integers(1, 9)), int(RNG.integers(0, 11)), bool(RNG.integers(2))
+        d = Demand(y_des=odd(3), effectiveness=odd((3, m)), preview=odd((n, 3)) if n else None,
+                   actuator_state=odd(2 * m) if state else None)
+        run_id, seq, t_us = (int(RNG.integers(0, 2**32)), int(RNG.integers(0, 2**32)), int(RNG.integers(0, 2**63)))
+        theta, mask = odd(3), int(RNG.integers(0, 256))
+        new_run, lockstep = bool(RNG.integers(2)), bool(RNG.integers(2))
+        flags = (wire.DemandFlags.NEW_RUN * new_run) | (wire.DemandFlags.LOCKSTEP * lockstep) | \
+            (wire.DemandFlags.HAS_ACTUATOR_STATE * state)
+        packet = wire.encode_demand(d, run_id=run_id, sequence=seq, time_usec=t_us, theta=theta, new_run=new_run,
+                                    lockstep=lockstep, failure_mask=mask)
+        assert packet == reference_bundle(d, run_id, seq, t_us, theta, int(flags), mask)
+
+
+def reference_commands(report: wire.CommandsReport) -> bytes:
+    """The answer as pymavlink's message object packs it; values beyond float32's range as ±inf."""
+    def f32(values):
+        return [v if abs(v) <= F32_MAX or v != v else float(np.copysign(np.inf, v)) for v in map(float, values)]
+    m = len(report.command_rad)
+    message = mav.MAVLink_mpca_surface_commands_message(
+        report.time_usec, report.run_id, report.sequence, m, f32(report.command_rad) + [0.0] * (8 - m),
+        f32(report.unallocated), [int(s) for s in report.saturation] + [0] * (8 - m), int(report.method),
+        int(report.status_flags), report.iterations, report.compute_time_us)
+    return pymavlink_pack(message, report.sequence % 256, wire.ALLOCATOR_SYSID, wire.ALLOCATOR_COMPID)
+
+
+def random_report(m: int) -> wire.CommandsReport:
+    return wire.CommandsReport(time_usec=int(RNG.integers(0, 2**63)), run_id=int(RNG.integers(0, 2**32)),
+                               sequence=int(RNG.integers(0, 2**32)), command_rad=odd(m), unallocated=odd(3),
+                               saturation=RNG.integers(0, 16, m).astype(np.uint8),
+                               method=Method(int(RNG.choice([int(x) for x in Method]))),
+                               status_flags=StatusFlags(int(RNG.integers(0, 2**16)) & sum(map(int, StatusFlags))),
+                               iterations=int(RNG.integers(0, 2**16)), compute_time_us=int(RNG.integers(0, 2**32)))
+
+
+def test_the_answer_encoder_writes_pymavlinks_bytes_for_any_values():
+    for _ in range(300):
+        report = random_report(int(RNG.integers(1, 9)))
+        assert wire.encode_commands(report) == reference_commands(report)
+
+
+def plain(value):
+    """A decoded value as comparable Python data: dataclasses field by field, arrays with their dtype."""
+    if dataclasses.is_dataclass(value):
+        return tuple((f.name, plain(getattr(value, f.name))) for f in dataclasses.fields(value))
+    return (value.dtype.str, value.shape, value.tolist()) if isinstance(value, np.ndarray) else value
+
+
+def verdict(decode, *args):
+    try:
+        decoded = decode(*args)
+    except wire.WireError as err:
+        return "rejected", err.cause, str(err)
+    return "ok", plain(decoded)
+
+
+def test_the_answer_decoder_gives_the_general_paths_verdicts():
+    """decode_commands_packet (the frame read straight from its bytes) against decode_commands of parse_packet,
+    on good answers, corrupted ones, and well-formed frames with every kind of bad content."""
+    good = [wire.encode_commands(dataclasses.replace(random_report(M), command_rad=RNG.normal(0, 0.1, M),
+                                                     unallocated=RNG.normal(0, 0.1, 3))) for _ in range(5)]
+    cases = list(good)
+    for packet in good:
+        cases += [corrupted(packet, int(RNG.integers(len(packet)))), packet[:int(RNG.integers(len(packet)))],
+                  packet + packet, packet + b"\x01"]
+    message = pymavlink_parse(good[0])[0]
+    base = {name: getattr(message, name) for name in message.fieldnames}
+    for change in ({"surface_count": 0}, {"surface_count": 9}, {"surface_count": M - 1}, {"method": 9},
+                   {"command": [np.nan] + base["command"][1:]}, {"unallocated": [0.0, np.inf, 0.0]},
+                   {"command": base["command"][:M] + [0.5] * (8 - M)}, {"saturation": base["saturation"][:M] + [1, 0]},
+                   {"saturation": [16] + base["saturation"][1:]}, {"status_flags": 0x8000}):
+        cases.append(pymavlink_pack(mav.MAVLink_mpca_surface_commands_message(**(base | change)), 0, 1, 1))
+    cases += [wire.encode_demand(random_demand(), run_id=1, time_usec=0),
+              wire.encode_status(wire.StatusReport(time_usec=1))]
+    outcomes = set()
+    for packet in cases:
+        for m in (None, M):
+            fast = verdict(wire.decode_commands_packet, packet, m)
+            slow = verdict(lambda data, m: wire.decode_commands(wire.parse_packet(data)[0], m), packet, m)
+            assert fast == slow, packet
+            outcomes.add(fast[1] if fast[0] == "rejected" else "ok")
+    assert {"ok", wire.RejectCause.BAD_CRC, wire.RejectCause.INCOMPLETE, wire.RejectCause.BAD_DIMENSION,
+            wire.RejectCause.NOT_FINITE, wire.RejectCause.OTHER} <= outcomes
+
+
+def test_the_fast_demand_decoder_names_what_the_general_one_names():
+    """Well-formed bundles with bad content: the same cause and the same message, read straight from the bytes
+    or through pymavlink's messages."""
+    eff, act, dem = pymavlink_parse(wire.encode_demand(random_demand(), run_id=3, time_usec=60_000))
+    fields = [{name: getattr(msg, name) for name in msg.fieldnames} for msg in (eff, act, dem)]
+    changes = [(0, {"surface_count": M - 1}), (1, {"surface_count": M + 1}), (2, {"preview_count": 11}),
+               (0, {"theta": [0.0, np.nan, 0.0]}), (0, {"effectiveness": [np.inf] + fields[0]["effectiveness"][1:]}),
+               (2, {"y_des": [0.0, 0.0, -np.inf]}), (2, {"preview": fields[2]["preview"][:29] + [np.nan]}),
+               (1, {"position": [np.nan] * 8}), (1, {"rate": fields[1]["rate"][:7] + [np.inf]}),
+               (0, {"effectiveness": fields[0]["effectiveness"][:7] + [1.0] + fields[0]["effectiveness"][8:]}),
+               (2, {"preview_count": 9}), (2, {"failure_mask": 1 << M}), (1, {"position": fields[1]["position"][:7] + [1.0]}),
+               (1, {"rate": fields[1]["rate"][:M] + [-1.0, 0.0]}), (2, {"flags": 0x80}), (2, {"flags": 0}),
+               (1, {"sequence": 5}), (0, {"run_id": 4}), (2, {})]
+    causes = set()
+    for index, change in changes:
+        parts = [dict(f) for f in fields]
+        parts[index].update(change)
+        packet = b"".join(pymavlink_pack(cls(**values), 0, 1, 25) for cls, values in zip(
+            (mav.MAVLink_mpca_effectiveness_message, mav.MAVLink_mpca_actuator_state_message,
+             mav.MAVLink_mpca_demand_message), parts))
+        fast = verdict(wire.decode_demand_packet, packet, M)
+        slow = verdict(wire.decode_demand, pymavlink_parse(packet), M)
+        assert fast == slow and (fast[0] == "rejected") == bool(change), change
+        causes.add(fast[1] if fast[0] == "rejected" else "ok")
+    assert {"ok", wire.RejectCause.BAD_DIMENSION, wire.RejectCause.NOT_FINITE, wire.RejectCause.UNKNOWN_SURFACE,
+            wire.RejectCause.OTHER, wire.RejectCause.INCOMPLETE} <= causes
