@@ -32,5 +32,5 @@ class WireLink:
                                     time_usec=round(self.sequence * SAMPLE_PERIOD_S * 1e6), new_run=self.sequence == 0, lockstep=True,
                                     failure_mask=self.failure_mask)
         outcome = self.server.demand(packet, time.perf_counter())
-        report = wire.decode_commands(wire.parse_packet(self.server.commands_packet(outcome))[0])
+        report = wire.decode_commands_packet(self.server.commands_packet(outcome))
         return report.to_result(self.vehicle.m)

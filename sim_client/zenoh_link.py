@@ -39,7 +39,7 @@ class ZenohLink(TransportLink):
 
     def _on_surfaces(self, sample) -> None:
         try:
-            self.deliver_commands(wire.decode_commands(wire.parse_packet(sample.payload.to_bytes())[0]))
+            self.deliver_commands(wire.decode_commands_packet(sample.payload.to_bytes()))
         except wire.WireError:
             return
 
