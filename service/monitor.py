@@ -211,15 +211,19 @@ class StepMonitor:
             self._spare = self._prepared_chain()
 
     def step(self, demand: Demand, run_id: int, sequence: int, arrival_s: float, lockstep: bool = False,
-             new_run: bool = False, time_usec: int = 0, failure_mask: int = 0) -> StepOutcome | None:
+             new_run: bool = False, time_usec: int = 0, failure_mask: int = 0,
+             checked: bool = False) -> StepOutcome | None:
         """Allocate one demand; None (and counted by cause) when it does not fit the vehicle
         (:class:`~mpca.service.allocator.DemandError`), another run is active, or its sequence number goes
         backwards. ``failure_mask``: the failures the client takes to be in force; one that is not (this allocator
-        restarted, say) gets the last command back flagged FAILURE_UNCONFIRMED, and nothing is allocated."""
-        try:
-            demand = check_demand(demand, self.vehicle.m)
-        except DemandError as err:
-            return self._refuse(err.cause, str(err))
+        restarted, say) gets the last command back flagged FAILURE_UNCONFIRMED, and nothing is allocated.
+        ``checked``: the demand is the wire decoder's (``wire.decode_demand_packet`` for this vehicle's m), which
+        has made every check of ``check_demand`` already (float64, the shapes for m, ≤ 10 preview rows, finite)."""
+        if not checked:
+            try:
+                demand = check_demand(demand, self.vehicle.m)
+            except DemandError as err:
+                return self._refuse(err.cause, str(err))
         if self.refuses_run(run_id, arrival_s):
             return self._refuse(RejectCause.RUN_BUSY, f"demand of run {run_id} while run {self.run_id} is active")
         if new_run or run_id != self.run_id:

@@ -95,7 +95,7 @@ class PacketServer:
         started = time.perf_counter()
         outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
                                     lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec,
-                                    failure_mask=packet.failure_mask)
+                                    failure_mask=packet.failure_mask, checked=True)
         if outcome is None:
             cause, reason = self.monitor.rejection
             self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {reason}")
@@ -134,8 +134,8 @@ class PacketServer:
     def commands_packet(outcome) -> bytes:
         return wire.encode_commands(wire.CommandsReport(
             time_usec=outcome.time_usec, run_id=outcome.run_id, sequence=outcome.sequence,
-            command_rad=tuple(outcome.command_rad), unallocated=tuple(outcome.unallocated),
-            saturation=tuple(int(x) for x in outcome.saturation), method=int(outcome.method),
+            command_rad=outcome.command_rad, unallocated=outcome.unallocated, saturation=outcome.saturation,
+            method=int(outcome.method),
             status_flags=int(outcome.flags), iterations=min(outcome.iterations, 0xFFFF),
             compute_time_us=int(outcome.compute_time_s * 1e6)))
 
