@@ -4,13 +4,16 @@
 Records a closed-loop MPCA run of a paper scenario (``bench_step.record_closed_loop``, default T2-6) and replays
 its events (demands and failure reports), in this one process:
 
-- ``allocator``: ``Allocator(vehicle, "mpca").step`` alone;
+- ``allocator``: ``Allocator(vehicle, "mpca").step`` alone, on the recorded demands and on the same demands
+  rounded to the wire's float32 (encoded and decoded beforehand, untimed): the rounding alone changes OSQP's
+  iterations, so the second is the step the wire link's allocator takes;
 - ``wire``: ``WireLink.step``, the daemon's per-packet path without a transport (encode the demand bundle,
   ``PacketServer.demand``: decode, checks, the deadline monitor's step; ``PacketServer.commands_packet``; parse and
   decode the answer);
 - the codec stages of that step, timed one by one in a replay of their own: ``encode demand``
   (``wire.encode_demand``), ``decode demand`` (``wire.decode_demand_packet``), ``encode answer``
-  (``PacketServer.commands_packet``), ``decode answer`` (``wire.decode_commands`` of ``wire.parse_packet``).
+  (``PacketServer.commands_packet``), ``decode answer`` (``wire.decode_commands_packet``; for a revision without it,
+  ``wire.decode_commands`` of ``wire.parse_packet``, as the wire link did then).
 
 ``--baseline REV`` also loads ``schemas/wire.py`` and ``schemas/frames.py`` as they are at git revision REV (beside
 the current ones, sharing the contract and the generated codec) and times the wire step and the stages with them
@@ -66,7 +69,10 @@ def load_codec(rev: str):
             (Path(folder) / file).write_bytes(source)
         package.__path__ = [folder]
         sys.modules[name] = package
-        return importlib.import_module(f"{name}.wire")
+        codec = importlib.import_module(f"{name}.wire")
+    if not hasattr(codec, "decode_commands_packet"):   # before it, the simulator decoded the answer this way
+        codec.decode_commands_packet = lambda data, m=None: codec.decode_commands(codec.parse_packet(data)[0], m)
+    return codec
 
 
 @contextmanager
@@ -121,7 +127,7 @@ def stage_replay(codec, vehicle, events, out: dict) -> None:
             outcome = server.demand(packet, time.perf_counter())
             elapsed, answer = timed(server.commands_packet, outcome)
             out["encode answer"].append(elapsed)
-            out["decode answer"].append(timed(lambda: codec.decode_commands(codec.parse_packet(answer)[0]))[0])
+            out["decode answer"].append(timed(codec.decode_commands_packet, answer)[0])
 
 
 def calibration_us() -> float:
@@ -146,12 +152,15 @@ def main(argv=None) -> int:
 
     vehicle, events = record_closed_loop(args.scenario, load_vehicle(DEFAULT_VEHICLE), args.duration)
     codecs = {"current": wire} | ({f"baseline {args.baseline}": load_codec(args.baseline)} if args.baseline else {})
+    rounded = [(kind, item if kind == "failure" else wire.decode_demand_packet(
+        wire.encode_demand(item, run_id=1, time_usec=0), vehicle.m).demand) for kind, item in events]
     calibration = [calibration_us()]
-    allocator = []
+    allocator, allocator_f32 = [], []
     wire_step = {name: [] for name in codecs}
     stages = {name: {stage: [] for stage in STAGES} for name in codecs}
     for _ in range(args.rounds):
         replay(Allocator(vehicle, "mpca"), events, allocator)
+        replay(Allocator(vehicle, "mpca"), rounded, allocator_f32)
         for name, codec in codecs.items():
             with codec_in_use(codec):
                 replay(WireLink(vehicle), events, wire_step[name])
@@ -160,22 +169,27 @@ def main(argv=None) -> int:
 
     report = {"scenario": args.scenario, "duration_s": args.duration, "rounds": args.rounds,
               "calibration_sum_range_1000_us": calibration, "allocator_step": summary(allocator),
+              "allocator_step_float32_demands": summary(allocator_f32),
               "codecs": {name: {"wire_step": summary(wire_step[name]),
                                 "stages": {stage: summary(stages[name][stage]) for stage in STAGES}}
                          for name in codecs}}
     for name, r in report["codecs"].items():
         r["wire_minus_allocator_p50_us"] = r["wire_step"]["p50_us"] - report["allocator_step"]["p50_us"]
+        r["wire_minus_allocator_float32_p50_us"] = (r["wire_step"]["p50_us"]
+                                                    - report["allocator_step_float32_demands"]["p50_us"])
 
     print(f"{args.scenario}, {args.duration:g} s, {args.rounds} rounds; calibration sum(range(1000)): "
           + ", ".join(f"{c:.1f}" for c in calibration) + " us")
     print(f"{'path':<40} {'p50 us':>8} {'p99 us':>8} {'n':>6}")
-    rows = [("allocator step", report["allocator_step"])]
+    rows = [("allocator step", report["allocator_step"]),
+            ("allocator step, float32 demands", report["allocator_step_float32_demands"])]
     for name, r in report["codecs"].items():
         rows += [(f"{name}: wire step", r["wire_step"])] + [(f"{name}: {s}", r["stages"][s]) for s in STAGES]
     for label, r in rows:
         print(f"{label:<40} {r['p50_us']:>8.1f} {r['p99_us']:>8.1f} {r['n']:>6}")
     for name, r in report["codecs"].items():
-        print(f"{name}: wire step - allocator step at p50: {r['wire_minus_allocator_p50_us']:.1f} us")
+        print(f"{name}: wire step - allocator step at p50: {r['wire_minus_allocator_p50_us']:.1f} us "
+              f"(- the allocator step on float32 demands: {r['wire_minus_allocator_float32_p50_us']:.1f} us)")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
     return 0
