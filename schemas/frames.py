@@ -40,8 +40,12 @@ _KEYS = {i: tuple((name, start if count == 1 else slice(start, start + count))
                   for name, (start, count) in zip(mav.mavlink_map[i].fieldnames, _LAYOUTS[i])) for i in FAST_IDS}
 
 
-def _crc(body: bytes, crc_extra: int) -> int:
-    return mcrf4xx(bytes((crc_extra,)), mcrf4xx(body, 0xFFFF))
+# per fast message: its CRC_EXTRA as a byte, its full payload size
+_FAST = {i: (bytes((mav.mavlink_map[i].crc_extra,)), mav.mavlink_map[i].unpacker.size) for i in FAST_IDS}
+
+
+def _crc(body: bytes, crc_extra: bytes) -> int:
+    return mcrf4xx(crc_extra, mcrf4xx(body, 0xFFFF))
 
 
 def _flat(cls, fields) -> list:
@@ -61,7 +65,7 @@ def frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int) -> byt
     payload = payload.rstrip(b"\x00") or b"\x00"
     body = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq & 0xFF, sysid, compid, msg_id & 0xFFFF,
                         msg_id >> 16) + payload
-    return body + _CRC.pack(_crc(memoryview(body)[1:], mav.mavlink_map[msg_id].crc_extra))
+    return body + _CRC.pack(_crc(memoryview(body)[1:], bytes((mav.mavlink_map[msg_id].crc_extra,))))
 
 
 def pack_fields(msg_id: int, fields, seq: int, sysid: int, compid: int) -> bytes:
@@ -96,14 +100,14 @@ def split(data: bytes) -> list[tuple[int, tuple, bytes]] | None:
         magic, mlen, incompat, compat, seq, sysid, compid, low, high = _HEADER.unpack_from(data, pos)
         msg_id = low | high << 16
         end = pos + _HEADER_LEN + mlen
-        if msg_id not in _LAYOUTS or incompat or end + _CRC_LEN > size:
+        fast = _FAST.get(msg_id)
+        if fast is None or incompat or end + _CRC_LEN > size:
             return None
-        cls = mav.mavlink_map[msg_id]
-        if _CRC.unpack_from(data, end)[0] != _crc(data[pos + 1:end], cls.crc_extra):
+        crc_extra, full = fast
+        if _CRC.unpack_from(data, end)[0] != _crc(data[pos + 1:end], crc_extra):
             return None
         payload = data[pos + _HEADER_LEN:end]
-        full = cls.unpacker.size
-        payload = payload[:full] if len(payload) >= full else payload + bytes(full - len(payload))
+        payload = payload[:full] if mlen >= full else payload + bytes(full - mlen)
         frames.append((msg_id, (incompat, compat, mlen, seq, sysid, compid), payload))
         pos = end + _CRC_LEN
     return frames

@@ -81,6 +81,7 @@ class WireError(ValueError):
 
 _BUNDLE_IDS = (mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE,
                mav.MAVLINK_MSG_ID_MPCA_DEMAND)
+_BUNDLE_ID_SET = frozenset(_BUNDLE_IDS)
 _KIND_BY_ID = {**{i: PacketKind.DEMAND for i in _BUNDLE_IDS},
                mav.MAVLINK_MSG_ID_MPCA_FAILURE: PacketKind.FAILURE,
                mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS: PacketKind.COMMANDS,
@@ -321,8 +322,8 @@ def is_demand_bundle(data: bytes) -> bool:
 
 
 def _bundle_ids_ok(parts) -> bool:
-    ids = [msg_id for msg_id, _, _ in parts]
-    return len(set(ids)) == len(ids) and all(msg_id in _BUNDLE_IDS for msg_id in ids)
+    ids = {part[0] for part in parts}
+    return len(ids) == len(parts) and ids <= _BUNDLE_ID_SET
 
 
 def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
