@@ -6,7 +6,8 @@ layouts known from the generated codec, so this module reads and writes them dir
 CRC (CRC-16/MCRF4XX with CRC_EXTRA, through ``fastcrc`` as pymavlink uses it):
 
 - :func:`pack` makes exactly the bytes pymavlink's ``pack`` makes for an unsigned frame (trailing zeros of the
-  payload trimmed, as MAVLink 2 allows);
+  payload trimmed, as MAVLink 2 allows); :func:`frame` does the same for a payload already packed (the step
+  path's encoders in ``wire`` pack theirs straight from float lists);
 - :func:`parse` reads a packet of contiguous, unsigned frames of :data:`FAST_IDS` and returns the same message
   objects (fields, header) as pymavlink's decoder. Anything else (a bad CRC, another id, a signed or truncated
   frame, stray bytes) returns None, and ``wire.parse_packet`` falls back to pymavlink, whose verdicts (the reject
