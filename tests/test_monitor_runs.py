@@ -150,3 +150,19 @@ def test_the_status_carries_where_the_time_of_the_steps_went():
     assert len(status.stage_p50_us) == len(wire.STAGES) and status.stage_p50_us[1] > 0   # allocating takes time
     assert all(p99 >= p50 for p50, p99 in zip(status.stage_p50_us, status.stage_p99_us))
     assert set(daemon.timing()["stages"]) == set(wire.STAGES)
+
+
+def test_a_wire_decoded_demand_steps_without_a_second_check_as_with_it():
+    """PacketServer hands the monitor the wire decoder's demand with checked=True (the decoder made every check
+    of check_demand): the same answers, bit for bit, as the same demands through check_demand."""
+    from mpca.schemas import wire
+
+    checked, unchecked = monitor_with_clock(), monitor_with_clock()
+    for d in demands(20):
+        packet = wire.decode_demand_packet(wire.encode_demand(d, run_id=1, time_usec=0), VEHICLE.m)
+        a, b = (monitor.step(packet.demand, 1, d.sequence, arrival_s=monitor.clock.tick(), lockstep=True,
+                             checked=flag) for monitor, flag in ((checked, True), (unchecked, False)))
+        assert np.array_equal(a.command_rad, b.command_rad) and (a.method, a.flags) == (b.method, b.flags)
+    # the check the flag skips is the one that refuses what the wire decoder never lets through
+    assert unchecked.step(Demand(y_des=np.full(3, np.nan), effectiveness=G), 1, 99, unchecked.clock.tick()) is None
+    assert unchecked.rejection[0] is RejectCause.NOT_FINITE
