@@ -69,8 +69,12 @@ def load_codec(rev: str):
             (Path(folder) / file).write_bytes(source)
         package.__path__ = [folder]
         sys.modules[name] = package
-        codec = importlib.import_module(f"{name}.wire")
-    if not hasattr(codec, "decode_commands_packet"):   # before it, the simulator decoded the answer this way
+        return with_answer_decoder(importlib.import_module(f"{name}.wire"))
+
+
+def with_answer_decoder(codec):
+    """``codec`` with ``decode_commands_packet``: a revision before it decodes as the wire link did then."""
+    if not hasattr(codec, "decode_commands_packet"):
         codec.decode_commands_packet = lambda data, m=None: codec.decode_commands(codec.parse_packet(data)[0], m)
     return codec
 
@@ -151,7 +155,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     vehicle, events = record_closed_loop(args.scenario, load_vehicle(DEFAULT_VEHICLE), args.duration)
-    codecs = {"current": wire} | ({f"baseline {args.baseline}": load_codec(args.baseline)} if args.baseline else {})
+    codecs = {"current": with_answer_decoder(wire)} | ({f"baseline {args.baseline}": load_codec(args.baseline)} if args.baseline else {})
     rounded = [(kind, item if kind == "failure" else wire.decode_demand_packet(
         wire.encode_demand(item, run_id=1, time_usec=0), vehicle.m).demand) for kind, item in events]
     calibration = [calibration_us()]
