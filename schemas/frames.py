@@ -6,7 +6,8 @@ layouts known from the generated codec, so this module reads and writes them dir
 CRC (CRC-16/MCRF4XX with CRC_EXTRA, through ``fastcrc`` as pymavlink uses it):
 
 - :func:`pack` makes exactly the bytes pymavlink's ``pack`` makes for an unsigned frame (trailing zeros of the
-  payload trimmed, as MAVLink 2 allows);
+  payload trimmed, as MAVLink 2 allows); :func:`frame` does the same for a payload already packed (the step
+  path's encoders in ``wire`` pack theirs straight from float lists);
 - :func:`parse` reads a packet of contiguous, unsigned frames of :data:`FAST_IDS` and returns the same message
   objects (fields, header) as pymavlink's decoder. Anything else (a bad CRC, another id, a signed or truncated
   frame, stray bytes) returns None, and ``wire.parse_packet`` falls back to pymavlink, whose verdicts (the reject
@@ -35,10 +36,17 @@ def _layout(cls) -> tuple:
 
 
 _LAYOUTS = {i: _layout(mav.mavlink_map[i]) for i in FAST_IDS}
+# per field, in the constructor's order: (name, index or slice of its values in the unpacked tuple)
+_KEYS = {i: tuple((name, start if count == 1 else slice(start, start + count))
+                  for name, (start, count) in zip(mav.mavlink_map[i].fieldnames, _LAYOUTS[i])) for i in FAST_IDS}
 
 
-def _crc(body: bytes, crc_extra: int) -> int:
-    return mcrf4xx(bytes((crc_extra,)), mcrf4xx(body, 0xFFFF))
+# per fast message: its CRC_EXTRA as a byte, its full payload size
+_FAST = {i: (bytes((mav.mavlink_map[i].crc_extra,)), mav.mavlink_map[i].unpacker.size) for i in FAST_IDS}
+
+
+def _crc(body: bytes, crc_extra: bytes) -> int:
+    return mcrf4xx(crc_extra, mcrf4xx(body, 0xFFFF))
 
 
 def _flat(cls, fields) -> list:
@@ -52,14 +60,20 @@ def _flat(cls, fields) -> list:
     return values
 
 
+def frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
+    """One unsigned MAVLink 2 frame of message ``msg_id`` with its full-size ``payload`` (the generated
+    ``unpacker``'s layout): byte for byte what pymavlink's ``pack`` makes."""
+    payload = payload.rstrip(b"\x00") or b"\x00"
+    body = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq & 0xFF, sysid, compid, msg_id & 0xFFFF,
+                        msg_id >> 16) + payload
+    return body + _CRC.pack(_crc(memoryview(body)[1:], bytes((mav.mavlink_map[msg_id].crc_extra,))))
+
+
 def pack_fields(msg_id: int, fields, seq: int, sysid: int, compid: int) -> bytes:
     """One unsigned MAVLink 2 frame of message ``msg_id`` with ``fields`` (name -> value, sequences for arrays,
     as the generated constructor takes them): byte for byte what pymavlink's ``pack`` makes."""
     cls = mav.mavlink_map[msg_id]
-    payload = cls.unpacker.pack(*_flat(cls, fields)).rstrip(b"\x00") or b"\x00"
-    body = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq & 0xFF, sysid, compid, msg_id & 0xFFFF,
-                        msg_id >> 16) + payload
-    return body + _CRC.pack(_crc(memoryview(body)[1:], cls.crc_extra))
+    return frame(msg_id, cls.unpacker.pack(*_flat(cls, fields)), seq, sysid, compid)
 
 
 def pack(message, seq: int, sysid: int, compid: int) -> bytes:
@@ -87,14 +101,14 @@ def split(data: bytes) -> list[tuple[int, tuple, bytes]] | None:
         magic, mlen, incompat, compat, seq, sysid, compid, low, high = _HEADER.unpack_from(data, pos)
         msg_id = low | high << 16
         end = pos + _HEADER_LEN + mlen
-        if msg_id not in _LAYOUTS or incompat or end + _CRC_LEN > size:
+        fast = _FAST.get(msg_id)
+        if fast is None or incompat or end + _CRC_LEN > size:
             return None
-        cls = mav.mavlink_map[msg_id]
-        if _CRC.unpack_from(data, end)[0] != _crc(data[pos + 1:end], cls.crc_extra):
+        crc_extra, full = fast
+        if _CRC.unpack_from(data, end)[0] != _crc(data[pos + 1:end], crc_extra):
             return None
         payload = data[pos + _HEADER_LEN:end]
-        full = cls.unpacker.size
-        payload = payload[:full] if len(payload) >= full else payload + bytes(full - len(payload))
+        payload = payload[:full] if mlen >= full else payload + bytes(full - mlen)
         frames.append((msg_id, (incompat, compat, mlen, seq, sysid, compid), payload))
         pos = end + _CRC_LEN
     return frames
@@ -111,10 +125,8 @@ def _frame_bytes(data: bytes):
 
 def record(msg_id: int, payload: bytes) -> dict:
     """The fields of one full-size payload by name: numbers, and tuples for arrays (pymavlink's values)."""
-    cls = mav.mavlink_map[msg_id]
-    values = cls.unpacker.unpack(payload)
-    return {name: values[start] if count == 1 else values[start:start + count]
-            for name, (start, count) in zip(cls.fieldnames, _LAYOUTS[msg_id])}
+    values = mav.mavlink_map[msg_id].unpacker.unpack(payload)
+    return {name: values[key] for name, key in _KEYS[msg_id]}
 
 
 def record_of(message) -> dict:
