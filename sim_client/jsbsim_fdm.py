@@ -49,15 +49,17 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import tempfile
 import warnings
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
 from mpca.schemas.vehicle import Vehicle
 from mpca.sim_client.aero import Identification
-from mpca.sim_client.jsbsim_model import FCS_ACTIVE, passthrough_model
+from mpca.sim_client.jsbsim_model import FCS_ACTIVE, passthrough_model, properties_read
 
 log = logging.getLogger("mpca.sim.jsbsim")
 
@@ -161,8 +163,10 @@ class JSBSimFDM:
         if not source.is_file():
             known = sorted(p.name for p in (root / "aircraft").iterdir() if p.is_dir())
             raise JSBSimError(f"jsbsim.model = {model!r}: no {source}; installed aircraft: {', '.join(known)}")
-        text, removed, self.throttles = passthrough_model(source.read_text(encoding="utf-8"), self.props)
-        log.info("JSBSim %s: FCS components bypassed: %s", model, ", ".join(removed))
+        xml_text = source.read_text(encoding="utf-8")
+        text, removed, dropped, self.throttles = passthrough_model(xml_text, self.props, _read_elsewhere(xml_text, root))
+        log.info("JSBSim %s: FCS components bypassed: %s; %d that nothing reads dropped", model, ", ".join(removed),
+                 len(dropped))
         fdm = jsbsim.FGFDMExec(str(root))
         fdm.set_debug_level(0)
         with tempfile.TemporaryDirectory(prefix="mpca-jsbsim-") as tmp:
@@ -361,6 +365,18 @@ class JSBSimFDM:
 
     def close(self) -> None:
         self.exec = self._surface_nodes = self._accel_nodes = self._state_nodes = self._fcs_node = None
+
+
+def _read_elsewhere(xml_text: str, root: Path) -> set[str]:
+    """The properties read by the engine, thruster and system files an aircraft file names (JSBSim looks for them in
+    the package's engine/ and systems/ directories)."""
+    found: set[str] = set()
+    for kind, name in re.findall(r"<(engine|thruster|system)\b[^>]*\bfile=[\"']([^\"']+)[\"']", xml_text):
+        path = root / ("systems" if kind == "system" else "engine") / name
+        path = path if path.suffix == ".xml" else path.with_name(name + ".xml")
+        if path.is_file():
+            found |= properties_read(ET.fromstring(path.read_text(encoding="utf-8")))
+    return found
 
 
 def inertia(fdm) -> np.ndarray:

@@ -6,7 +6,7 @@ copy of the installed model's XML (never the installed file) in which:
 
 1. every FCS component that writes one of the driven properties (an ``<output>`` of that name, or a component
    named after it) is removed, so the property keeps the value the simulator sets; what the model computes from
-   the position (e.g. the T-38's ``fcs/flap-pos-norm`` from ``fcs/flap-pos-deg``) still runs. The engines'
+   the position still runs where something reads it (5.). The engines'
    throttle positions (``fcs/throttle-pos-norm[i]``) are held the same way: the simulator keeps them at their
    trim value (nobody moves the throttle in these runs), which also takes the F-22's 1 s throttle lag filter and
    its post-stall FADEC boost out of the loop (a lag filter cannot be started settled after a JSBSim reset);
@@ -15,10 +15,16 @@ copy of the installed model's XML (never the installed file) in which:
 3. every remaining channel executes only while ``mpca/fcs-active`` is 1: the identification evaluates the model
    with integration suspended, and a channel that ran then would advance its filters (the F-22's leading-edge
    flap lead-lag) once per evaluation;
-4. ``<output>`` elements (CSV logs JSBSim would write into the working directory) are dropped.
+4. ``<output>`` elements (CSV logs JSBSim would write into the working directory) are dropped;
+5. every remaining FCS component whose outputs nothing reads is dropped, and so is a channel left empty: the
+   upstream parts of the bypassed channels (the F-22's pitch and lateral control laws, 75 components that made
+   an integration step cost 41 µs instead of 31), the T-38's flap normaliser. A component is kept if one of its
+   outputs is read outside the FCS (the rest of the aircraft file, the engine and system files it names), by a
+   kept component, or by JSBSim's own code (:data:`CXX_READ`), or is not an ``fcs/`` property. What is dropped
+   computed nothing the model uses: the flight is the same to the bit.
 
-Everything else (mass, aerodynamics, propulsion, the remaining FCS: throttles, thrust, leading-edge flaps, gear) is
-the model as its authors wrote it. Pure: XML text in, XML text out; the shell writes it into a temporary directory.
+Everything else (mass, aerodynamics, propulsion, the FCS that is read: the F-22's thrust normalisation,
+leading-edge flaps, gear) is the model as its authors wrote it. Pure: XML text in, XML text out; the shell writes it into a temporary directory.
 """
 from __future__ import annotations
 
@@ -28,6 +34,12 @@ import xml.etree.ElementTree as ET
 FCS_ACTIVE = "mpca/fcs-active"
 # Surface positions JSBSim's FGFCS binds itself (FGFCS::bind); any other driven property is declared.
 FCS_BOUND = re.compile(r"fcs/(left-aileron|right-aileron|elevator|rudder|flap|speedbrake|spoiler)-pos-(rad|deg|norm)")
+# FCS properties JSBSim's C++ reads directly (FGPropulsion: the engine controls; FGLGear: brakes, steering):
+# whatever writes them stays, though no XML reads them.
+CXX_READ = re.compile(r"fcs/((throttle|mixture|advance|feather)-pos-norm|steer-pos-deg)(\[\d+\])?"
+                      r"|fcs/(left|right|center)-brake-cmd-norm|fcs/wing-fold-pos-norm")
+# A property name as the XML mentions it (in <input>, <property>, a switch's test, a gain, an attribute …).
+PROPERTY_TOKEN = re.compile(r"[A-Za-z_][\w.\-]*(?:/[\w.\-]+)+(?:\[\d+\])?")
 
 
 class ModelError(ValueError):
@@ -52,6 +64,43 @@ def _writes(component: ET.Element) -> set[str]:
     return outs
 
 
+def properties_read(element: ET.Element) -> set[str]:
+    """Every property name the element's texts and attributes mention, lower case (over-counting is harmless: it
+    only keeps more of the FCS)."""
+    found: set[str] = set()
+    for el in element.iter():
+        for text in (el.text or "", *el.attrib.values()):
+            found.update(_canonical(t.lower()) for t in PROPERTY_TOKEN.findall(text))
+    return found
+
+
+def _prune(fcs: ET.Element, read_outside: set[str]) -> list[str]:
+    """Drop the components whose outputs nothing reads (module docstring, 5.) and the channels left empty; returns
+    the names dropped. Liveness grows from what is read outside the FCS, so a dead loop (an integrator and its
+    anti-windup) goes as a whole."""
+    components = [(channel, c) for channel in fcs.findall("channel") for c in channel if c.tag != "property"]
+    reads = {c: properties_read(c) for _, c in components}
+    writes = {c: {p.lower() for p in _writes(c)} for _, c in components}
+    needed, live, grown = set(read_outside), set(), True
+    while grown:
+        grown = False
+        for _, c in components:
+            if c not in live and (not writes[c] or any(
+                    not p.startswith("fcs/") or CXX_READ.fullmatch(p) or p in needed for p in writes[c])):
+                live.add(c)
+                needed |= reads[c]
+                grown = True
+    dropped = []
+    for channel, c in components:
+        if c not in live:
+            channel.remove(c)
+            dropped.append(c.get("name"))
+    for channel in fcs.findall("channel"):
+        if all(c.tag == "property" for c in channel):
+            fcs.remove(channel)
+    return dropped
+
+
 def throttle_positions(root: ET.Element) -> list[str]:
     """The throttle position property of each engine of the model (JSBSim's FGFCS binds them)."""
     engines = root.find("propulsion")
@@ -65,11 +114,14 @@ def _declare(parent: ET.Element, name: str, value: float) -> None:
     parent.insert(0, el)
 
 
-def passthrough_model(xml_text: str, driven: list[str]) -> tuple[str, list[str], list[str]]:
-    """The pass-through copy of an aircraft file (module docstring), the names of the components removed and the
-    engines' throttle position properties (held by the simulator too).
+def passthrough_model(xml_text: str, driven: list[str], read_elsewhere: set[str] = frozenset()
+                      ) -> tuple[str, list[str], list[str], list[str]]:
+    """The pass-through copy of an aircraft file (module docstring), the names of the components removed because
+    they write a held property, the names of those dropped because nothing reads them, and the engines' throttle
+    position properties (held by the simulator too).
 
-    ``driven``: the surface position properties the simulator sets. Raises :class:`ModelError` if the text is not
+    ``driven``: the surface position properties the simulator sets; ``read_elsewhere``: the properties the engine
+    and system files the aircraft names read (:func:`properties_read`, lower case). Raises :class:`ModelError` if the text is not
     XML, has no ``<flight_control>``, a driven property is never read by the aerodynamics (a typo in the vehicle
     file), or a channel already has an ``execute`` switch.
     """
@@ -101,4 +153,6 @@ def passthrough_model(xml_text: str, driven: list[str]) -> tuple[str, list[str],
     _declare(fcs, FCS_ACTIVE, 1.0)
     for output in root.findall("output"):
         root.remove(output)
-    return ET.tostring(root, encoding="unicode"), removed, throttles
+    outside = set(read_elsewhere).union(*(properties_read(el) for el in root if el is not fcs))
+    dropped = _prune(fcs, outside)
+    return ET.tostring(root, encoding="unicode"), removed, dropped, throttles

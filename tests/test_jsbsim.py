@@ -17,6 +17,7 @@ from mpca.schemas.vehicle import VehicleFileError, load_vehicle, parse_vehicle  
 from mpca.sim_client.cli import main  # noqa: E402
 from mpca.schemas.contract import SAMPLE_PERIOD_S  # noqa: E402
 from mpca.sim_client.jsbsim_fdm import ACCELERATIONS, TRANSLATIONAL, JSBSimFDM, inertia  # noqa: E402
+from mpca.sim_client import jsbsim_model  # noqa: E402
 from mpca.sim_client.jsbsim_model import FCS_ACTIVE, ModelError, passthrough_model  # noqa: E402
 from mpca.sim_client.loop import run, scenario_vehicle  # noqa: E402
 from mpca.sim_client.scenarios import get_scenario, load_scenario_file  # noqa: E402
@@ -37,22 +38,51 @@ def vehicle(name: str):
 def test_passthrough_removes_what_writes_the_driven_surfaces_and_keeps_the_rest():
     text = (MODELS / "T38" / "T38.xml").read_text()
     driven = [s.jsbsim_property for s in vehicle("t38").surfaces]
-    copy, removed, throttles = passthrough_model(text, driven)
+    copy, removed, dropped, throttles = passthrough_model(text, driven)
     assert sorted(removed) == sorted(["Elevator Control", "Left Aileron Control", "Right Aileron Control",
                                       "Rudder Control", "Flaps Control", "Throttle1", "Throttle2"])
     assert throttles == ["fcs/throttle-pos-norm[0]", "fcs/throttle-pos-norm[1]"]
-    assert "Flap Position Normalizer" in copy        # computed from the flap position: still there
-    assert copy.count(f'execute="{FCS_ACTIVE}"') == text.count("<channel ")
+    assert "Flap Position Normalizer" in dropped     # fcs/flap-pos-norm: the aerodynamics read only the degrees
+    assert "Gear Control" in copy                    # gear/gear-pos-norm: kept
+    assert copy.count(f'execute="{FCS_ACTIVE}"') == copy.count("<channel ") > 0
     assert "<output" not in copy.split("</flight_control>")[1]   # no CSV logs
+
+
+PRUNED = """<fdm_config><flight_control><channel name="law">
+  <pure_gain name="fcs/gain"><input>fcs/elevator-cmd-norm</input><gain>2</gain></pure_gain>
+  <summer name="fcs/error"><input>fcs/gain</input><input>-fcs/windup</input></summer>
+  <integrator name="fcs/windup"><input>fcs/error</input><c1>1</c1></integrator>
+  <pure_gain name="fcs/read-by-aero"><input>fcs/upstream</input><gain>1</gain></pure_gain>
+  <pure_gain name="fcs/upstream"><input>velocities/q-rad_sec</input><gain>1</gain></pure_gain>
+  <switch name="fcs/tested"><default value="0"/><test value="1">fcs/in-a-test GT 0</test></switch>
+  <pure_gain name="fcs/in-a-test"><input>fcs/elevator-cmd-norm</input><gain>1</gain></pure_gain>
+  <pure_gain name="fcs/engine-reads"><input>fcs/elevator-cmd-norm</input><gain>1</gain></pure_gain>
+  <pure_gain name="fcs/throttle"><input>fcs/throttle-cmd-norm</input><output>fcs/throttle-pos-norm[1]</output>
+    <gain>1</gain></pure_gain>
+  <kinematic name="fcs/gear"><input>gear/gear-cmd-norm</input><output>gear/gear-pos-norm</output></kinematic>
+</channel><channel name="dead"><pure_gain name="fcs/alone"><input>fcs/x</input><gain>1</gain></pure_gain></channel>
+</flight_control><aerodynamics><function><product><property>fcs/read-by-aero</property>
+  <property>fcs/tested</property><property>fcs/elevator-pos-rad</property></product></function></aerodynamics>
+</fdm_config>"""
+
+
+def test_passthrough_drops_what_nothing_reads():
+    copy, removed, dropped, _ = passthrough_model(PRUNED, ["fcs/elevator-pos-rad"], {"fcs/engine-reads"})
+    assert removed == []
+    assert sorted(dropped) == ["fcs/alone", "fcs/error", "fcs/gain", "fcs/windup"]   # a dead loop goes as a whole
+    assert 'name="dead"' not in copy                                                 # so does an empty channel
+    for kept in ("read-by-aero", "upstream", "tested", "in-a-test", "engine-reads", "throttle", "gear"):
+        assert f'name="fcs/{kept}"' in copy, kept
 
 
 def test_passthrough_declares_what_the_fcs_does_not_bind():
     text = (MODELS / "f22" / "f22.xml").read_text()
-    copy, removed, _ = passthrough_model(text, [s.jsbsim_property for s in vehicle("f22").surfaces])
+    copy, removed, dropped, _ = passthrough_model(text, [s.jsbsim_property for s in vehicle("f22").surfaces])
     assert "fcs/tvc-position" in removed and "fcs/elevator-position" in removed
     fcs = copy.split("<flight_control")[1].split("</flight_control>")[0]
     assert ">fcs/tvc-pos-rad</property>" in fcs                          # declared: FGFCS has no such property
     assert ">fcs/elevator-pos-rad</property>" not in fcs                 # bound by FGFCS itself
+    assert "fcs/pitch-rate-integrator" in dropped and "fcs/thrust-normalized" not in dropped   # CmDtv reads it
 
 
 @pytest.mark.parametrize("text, driven, words", [
@@ -234,6 +264,20 @@ def test_mpca_flies_the_pull_up_and_jsbsim_flies_the_actuators(name):
     assert m.pitch_max_error < 5e-3, m                            # rad/s; measured 1.7e-3 (F-22), 3.5e-4 (T-38)
     assert max(m.roll_max_error, m.yaw_max_error) < 1e-4, m
     np.testing.assert_allclose(log.values, r.deflection, atol=1e-12)  # what JSBSim flew = the truth actuators
+
+
+@pytest.mark.parametrize("name", sorted(AIRCRAFT))
+def test_the_fcs_nothing_reads_changes_no_bit_of_the_flight(name, monkeypatch):
+    v = vehicle(name)
+    scenario = get_scenario("T1-1")
+    runs = []
+    for prune in (True, False):
+        if not prune:
+            monkeypatch.setattr(jsbsim_model, "_prune", lambda fcs, read_outside: [])
+        runs.append(run(scenario, Allocator(scenario_vehicle(scenario, v), "mpca"), duration_s=2.0, vehicle=v,
+                        fdm="jsbsim"))
+    for field in ("omega", "alpha", "beta", "intercept", "control_accel", "command", "deflection"):
+        np.testing.assert_array_equal(getattr(runs[0], field), getattr(runs[1], field), err_msg=field)
 
 
 @pytest.mark.parametrize("name", sorted(AIRCRAFT))
