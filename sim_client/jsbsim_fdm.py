@@ -83,6 +83,7 @@ ACCELERATIONS = ("accelerations/pdot-rad_sec2", "accelerations/qdot-rad_sec2", "
 TRANSLATIONAL = ("accelerations/udot-ft_sec2", "accelerations/vdot-ft_sec2", "accelerations/wdot-ft_sec2")
 SETTLE_RUNS = 5000               # evaluations allowed for the FCS filters to settle at a trim point
 SETTLED = 1e-12                  # ... settled: no acceleration moves by more than this between evaluations
+_NEXT, _AFTER_NEXT = np.array([1, 2, 0]), np.array([2, 0, 1])   # the cross product's index permutations
 
 
 class JSBSimError(RuntimeError):
@@ -144,10 +145,11 @@ class JSBSimFDM:
         self.lower, self.upper = vehicle.lower_rad, vehicle.upper_rad
         self.stride, self.steps = actuator_substeps // steps, steps
         self.exec = self._load(cfg.model, cfg.integration_step_s)
-        node = self.exec.get_property_manager().get_node   # property nodes: 5x faster than exec[name] to set
-        self._surface_nodes = [node(p) for p in self.props]
-        self._accel_nodes = [node(p) for p in ACCELERATIONS]
-        self._state_nodes = [node(p) for p in (*RATES, "aero/alpha-rad", "aero/beta-rad")]
+        # the property nodes' bound accessors (exec[name] looks the name up at every call)
+        node = self.exec.get_property_manager().get_node
+        self._surface_setters = [node(p).set_double_value for p in self.props]
+        self._accel_getters = [node(p).get_double_value for p in ACCELERATIONS]
+        self._state_getters = [node(p).get_double_value for p in (*RATES, "aero/alpha-rad", "aero/beta-rad")]
         self._fcs_node = node(FCS_ACTIVE)
         # f(ω) before the first identification: nothing known yet (JSBSim's mass balance runs at the first run)
         self._f_k, self._gyro_k, self._jacobian, self._jacobian_inv = np.zeros(3), np.zeros(3), np.eye(3), np.eye(3)
@@ -178,9 +180,12 @@ class JSBSimFDM:
         return fdm
 
     def _set_surfaces(self, delta: np.ndarray, scale: np.ndarray | None = None) -> None:
-        values = self.per_rad * (delta if scale is None else scale * delta)
-        for node, value in zip(self._surface_nodes, values.tolist()):
-            node.set_double_value(value)
+        self._set_values((self.per_rad * (delta if scale is None else scale * delta)).tolist())
+
+    def _set_values(self, values: list[float]) -> None:
+        """The surfaces' properties, in their own units."""
+        for set_value, value in zip(self._surface_setters, values):
+            set_value(value)
 
     def initial_deflection(self) -> np.ndarray:
         """Trim at the vehicle file's condition (module docstring); returns the trimmed deflections (rad)."""
@@ -307,35 +312,37 @@ class JSBSimFDM:
 
     # ---- per step ----------------------------------------------------------------------------------------------
     def measure(self) -> tuple[np.ndarray, float, float]:
-        p, q, r, alpha, beta = (node.get_double_value() for node in self._state_nodes)
+        p, q, r, alpha, beta = (get() for get in self._state_getters)
         return np.array([p, q, r]), alpha, beta
 
     def _evaluate(self) -> tuple[float, float, float]:
         """Body angular acceleration (rad/s²) of the model as it is set, integration suspended."""
         self.exec.run()
-        return tuple(node.get_double_value() for node in self._accel_nodes)
+        p, q, r = self._accel_getters
+        return p(), q(), r()
 
     def identify(self, delta: np.ndarray, scale: np.ndarray) -> Identification:
-        fdm, nodes = self.exec, self._surface_nodes
+        fdm, evaluate = self.exec, self._evaluate
         delta = np.asarray(delta, dtype=float)
-        values = (self.per_rad * scale * delta).tolist()
+        base = self.per_rad * (scale * delta)
+        values = base.tolist()
         steps = np.where(delta + PERTURBATION_RAD <= self.upper, PERTURBATION_RAD, -PERTURBATION_RAD)
-        moved = (values + self.per_rad * steps).tolist()
+        moved = (base + self.per_rad * steps).tolist()
         fdm.suspend_integration()
         self._fcs_node.set_double_value(0.0)
         try:
-            self._set_surfaces(np.zeros(self.m))
-            a_0 = self._evaluate()              # its α̇ is the state's (the previous step's last evaluations)
-            self._set_surfaces(delta, scale)
+            self._set_values([0.0] * self.m)
+            a_0 = evaluate()                    # its α̇ is the state's (the previous step's last evaluations)
+            self._set_values(values)
             for _ in range(SETTLE_AFTER_ZERO):  # the α̇, β̇ that a_0 left decay 100x per evaluation
-                a_k = self._evaluate()          # the last one is the reference
+                a_k = evaluate()                # the last one is the reference
             perturbed = []
-            for node, value, value_moved in zip(nodes, values, moved):
-                node.set_double_value(value_moved)
-                perturbed.append(self._evaluate())
-                node.set_double_value(value)
-                self._evaluate()                # restores what the next evaluation reads
-            self._evaluate()                    # the integration resumes from these accelerations
+            for set_value, value, value_moved in zip(self._surface_setters, values, moved):
+                set_value(value_moved)
+                perturbed.append(evaluate())
+                set_value(value)
+                evaluate()                      # restores what the next evaluation reads
+            evaluate()                          # the integration resumes from these accelerations
         finally:
             self._fcs_node.set_double_value(1.0)
             fdm.resume_integration()
@@ -364,7 +371,7 @@ class JSBSimFDM:
                 raise JSBSimError(f"JSBSim stopped at t = {self.exec.get_sim_time():.3f} s")
 
     def close(self) -> None:
-        self.exec = self._surface_nodes = self._accel_nodes = self._state_nodes = self._fcs_node = None
+        self.exec = self._surface_setters = self._accel_getters = self._state_getters = self._fcs_node = None
 
 
 def _read_elsewhere(xml_text: str, root: Path) -> set[str]:
@@ -387,11 +394,7 @@ def inertia(fdm) -> np.ndarray:
 
 
 def _gyro(omega: np.ndarray, jacobian: np.ndarray) -> np.ndarray:
-    """ω × Jω for ω of shape (..., 3) (np.cross and np.stack are slow on tiny arrays)."""
+    """ω × Jω for ω of shape (..., 3): component i is ω[i+1] h[i+2] − ω[i+2] h[i+1] with h = Jω, indices mod 3
+    (np.cross, slicing and fancy indexing are 2-7x slower than ``take`` on these tiny arrays)."""
     h = omega @ jacobian.T
-    out = np.empty_like(h)
-    p, q, r = omega[..., 0], omega[..., 1], omega[..., 2]
-    out[..., 0] = q * h[..., 2] - r * h[..., 1]
-    out[..., 1] = r * h[..., 0] - p * h[..., 2]
-    out[..., 2] = p * h[..., 1] - q * h[..., 0]
-    return out
+    return omega.take(_NEXT, -1) * h.take(_AFTER_NEXT, -1) - omega.take(_AFTER_NEXT, -1) * h.take(_NEXT, -1)
