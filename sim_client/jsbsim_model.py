@@ -20,11 +20,12 @@ copy of the installed model's XML (never the installed file) in which:
    upstream parts of the bypassed channels (the F-22's pitch and lateral control laws, 75 components that made
    an integration step cost 41 µs instead of 31), the T-38's flap normaliser. A component is kept if one of its
    outputs is read outside the FCS (the rest of the aircraft file, the engine and system files it names), by a
-   kept component, or by JSBSim's own code (:data:`CXX_READ`), or is not an ``fcs/`` property. What is dropped
-   computed nothing the model uses: the flight is the same to the bit.
+   kept component, or by JSBSim's own code (:data:`CXX_READ`), or is not an ``fcs/`` property, or if it draws
+   random numbers. What is dropped computed nothing the model uses: the flight is the same to the bit.
 
 Everything else (mass, aerodynamics, propulsion, the FCS that is read: the F-22's thrust normalisation,
-leading-edge flaps, gear) is the model as its authors wrote it. Pure: XML text in, XML text out; the shell writes it into a temporary directory.
+leading-edge flaps, gear) is the model as its authors wrote it. Pure: XML text in, XML text out; the shell writes
+it into a temporary directory.
 """
 from __future__ import annotations
 
@@ -74,6 +75,12 @@ def properties_read(element: ET.Element) -> set[str]:
     return found
 
 
+def _draws_random(component: ET.Element) -> bool:
+    """A sensor's noise or a random function: JSBSim draws them from one generator, so dropping one would shift
+    the draws of the others."""
+    return any(el.tag in ("noise", "random", "urandom") for el in component.iter())
+
+
 def _prune(fcs: ET.Element, read_outside: set[str]) -> list[str]:
     """Drop the components whose outputs nothing reads (module docstring, 5.) and the channels left empty; returns
     the names dropped. Liveness grows from what is read outside the FCS, so a dead loop (an integrator and its
@@ -85,7 +92,7 @@ def _prune(fcs: ET.Element, read_outside: set[str]) -> list[str]:
     while grown:
         grown = False
         for _, c in components:
-            if c not in live and (not writes[c] or any(
+            if c not in live and (not writes[c] or _draws_random(c) or any(
                     not p.startswith("fcs/") or CXX_READ.fullmatch(p) or p in needed for p in writes[c])):
                 live.add(c)
                 needed |= reads[c]

@@ -60,6 +60,7 @@ PRUNED = """<fdm_config><flight_control><channel name="law">
   <pure_gain name="fcs/throttle"><input>fcs/throttle-cmd-norm</input><output>fcs/throttle-pos-norm[1]</output>
     <gain>1</gain></pure_gain>
   <kinematic name="fcs/gear"><input>gear/gear-cmd-norm</input><output>gear/gear-pos-norm</output></kinematic>
+  <sensor name="fcs/noisy"><input>velocities/q-rad_sec</input><noise variation="PERCENT">0.01</noise></sensor>
 </channel><channel name="dead"><pure_gain name="fcs/alone"><input>fcs/x</input><gain>1</gain></pure_gain></channel>
 </flight_control><aerodynamics><function><product><property>fcs/read-by-aero</property>
   <property>fcs/tested</property><property>fcs/elevator-pos-rad</property></product></function></aerodynamics>
@@ -71,7 +72,7 @@ def test_passthrough_drops_what_nothing_reads():
     assert removed == []
     assert sorted(dropped) == ["fcs/alone", "fcs/error", "fcs/gain", "fcs/windup"]   # a dead loop goes as a whole
     assert 'name="dead"' not in copy                                                 # so does an empty channel
-    for kept in ("read-by-aero", "upstream", "tested", "in-a-test", "engine-reads", "throttle", "gear"):
+    for kept in ("read-by-aero", "upstream", "tested", "in-a-test", "engine-reads", "throttle", "gear", "noisy"):
         assert f'name="fcs/{kept}"' in copy, kept
 
 
