@@ -165,8 +165,9 @@ class JSBSimFDM:
         if not source.is_file():
             known = sorted(p.name for p in (root / "aircraft").iterdir() if p.is_dir())
             raise JSBSimError(f"jsbsim.model = {model!r}: no {source}; installed aircraft: {', '.join(known)}")
-        xml_text = source.read_text(encoding="utf-8")
-        text, removed, dropped, self.throttles = passthrough_model(xml_text, self.props, _read_elsewhere(xml_text, root))
+        original = source.read_text(encoding="utf-8")
+        elsewhere = _read_elsewhere(original, root)
+        text, removed, dropped, self.throttles = passthrough_model(original, self.props, elsewhere)
         log.info("JSBSim %s: FCS components bypassed: %s; %d that nothing reads dropped", model, ", ".join(removed),
                  len(dropped))
         fdm = jsbsim.FGFDMExec(str(root))

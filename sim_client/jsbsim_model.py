@@ -128,9 +128,9 @@ def passthrough_model(xml_text: str, driven: list[str], read_elsewhere: set[str]
     position properties (held by the simulator too).
 
     ``driven``: the surface position properties the simulator sets; ``read_elsewhere``: the properties the engine
-    and system files the aircraft names read (:func:`properties_read`, lower case). Raises :class:`ModelError` if the text is not
-    XML, has no ``<flight_control>``, a driven property is never read by the aerodynamics (a typo in the vehicle
-    file), or a channel already has an ``execute`` switch.
+    and system files the aircraft names read (:func:`properties_read`, lower case). Raises :class:`ModelError` if
+    the text is not XML, has no ``<flight_control>``, a driven property is never read by the aerodynamics (a typo in
+    the vehicle file), or a channel already has an ``execute`` switch.
     """
     try:
         root = ET.fromstring(xml_text)
