@@ -136,14 +136,15 @@ class MPCA:
         :meth:`prepare` once the answer is out, or at the start of the next step if nothing called it; either
         way the next step sees the same matrices, so the numbers do not depend on the shell."""
         c = self._configured
-        if c is None or c["failures"] != self.state.failures or not np.array_equal(c["lower"], lower) \
-                or not np.array_equal(c["upper"], upper):
+        if c is None or c["failures"] != self.state.failures or (c["lower"] != lower).any() \
+                or (c["upper"] != upper).any():
             self._write_matrices(g, lower, upper)
             return
         if self._refresh_due is not None:
             self._write_matrices(*self._refresh_due)
             c = self._configured
-        if np.linalg.norm(g - c["g"]) > self.settings.effectiveness_refresh_change * np.linalg.norm(c["g"]):
+        moved = (g - c["g"]).ravel()
+        if moved @ moved > c["refresh_sq"]:   # ‖G − G_used‖ > refresh change × ‖G_used‖ (Frobenius)
             self._refresh_due = (g, lower, upper)
 
     def _write_matrices(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
@@ -152,6 +153,7 @@ class MPCA:
         c = {"g": g, "lower": lower, "upper": upper, "failures": self.state.failures, "scale": axis_scale(g),
              "x_lower": np.concatenate([lower, -rate]), "x_upper": np.concatenate([upper, rate])}
         c["limits"] = self.target.tightened_limits(lower, upper)
+        c["refresh_sq"] = (self.settings.effectiveness_refresh_change * np.linalg.norm(g)) ** 2
         fixed = np.zeros(self.vehicle.m, dtype=bool)   # surfaces that no longer follow commands
         for f in self.state.failures.failures:
             fixed[f.surface] = f.kind in (FailureKind.LOCKED, FailureKind.FLOATING)
@@ -165,7 +167,7 @@ class MPCA:
         """x^r_0: carried from the last step (or x_k at the first), projected onto the present limits so that a
         surface that has just failed starts its reference where it now must be; failed surfaces at rest."""
         carried = x_k if self.state.reference_state is None else self.state.reference_state
-        start = np.clip(carried, x_lower, x_upper)
+        start = np.minimum(np.maximum(carried, x_lower), x_upper)
         m = self.vehicle.m
         for f in self.state.failures.failures:
             if f.kind in (FailureKind.LOCKED, FailureKind.FLOATING):
@@ -204,10 +206,12 @@ class MPCA:
             return self._hold(demand, g_now, lower, upper, status, iterations)
         self.last_tracking = tracking
 
-        command = np.clip(self.tracking.first_input(tracking.z) + u_ref[0], lower, upper)
+        command = np.minimum(np.maximum(self.tracking.first_input(tracking.z) + u_ref[0], lower), upper)
         x_next = model.predict(x_k, command)
-        self.state = replace(self.state, reference_state=x_ref[0], state_estimate=x_next, last_command=command,
-                             planned_positions=np.vstack([x_ref[1:, :v.m], x_ref[-1:, :v.m]]))
+        plan = np.empty((N, v.m))
+        plan[:-1], plan[-1] = x_ref[1:, :v.m], x_ref[-1, :v.m]   # shifted one step, the last held
+        self.state = MPCAState(reference_state=x_ref[0], state_estimate=x_next, last_command=command,
+                               failures=failures, planned_positions=plan)
         return AllocationResult(
             command_rad=command, unallocated=reference[0] - g_now @ x_next[:v.m],
             saturation=saturation_flags(command, lower, upper, x_next[v.m:], -model.rate_max_rad_s,

@@ -194,7 +194,7 @@ class TargetProblem:
         u_0 = δ_p clipped into the tightened box; on a fixed surface the centre of its band (where it is)."""
         centre = 0.5 * (limits[0] + limits[1])
         u_0 = np.where(self._fixed, centre, np.clip(preferred_rad, limits[0], limits[1]))
-        base = np.broadcast_to(u_0, (self.horizon, preferred_rad.size))
+        base = u_0[None, :].repeat(self.horizon, axis=0)
         if self.settings.preferred_input == PreferredInput.PREFERRED:
             return base
         return base + (self._k_pinv @ (residual - self._k @ base.ravel())).reshape(self.horizon, -1)

@@ -9,11 +9,12 @@ is on loopback (a driver on the head of a one-machine cluster). With an address 
 cluster's CPUs). Every node must have this package installed, the same version (each row records the version its
 worker ran).
 
-One task flies one case with one allocator in-process (:func:`~.flight.result_row`, ``num_cpus=1``). The vehicle
-is put in the object store once. A case that raises comes back as a failed row from the task itself; a task that
-dies (a worker crash, a lost node: Ray retries it once) becomes a failed row here. The driver keeps a window of
-twice the concurrency in flight, so a stop loses little work. Ctrl-C (or SIGTERM) returns at once; the caller has
-stored every row already handed back, and shutting Ray down stops the tasks in flight.
+One task flies one case with one allocator in-process (:func:`~.flight.result_row`, ``num_cpus=1``), the longest
+first (:func:`longest_first`). The vehicle is put in the object store once. A case that raises comes back as a
+failed row from the task itself; a task that dies (a worker crash, a lost node: Ray retries it once) becomes a
+failed row here. The driver keeps a window of twice the concurrency in flight, so a stop loses little work.
+Ctrl-C (or SIGTERM) returns at once; the caller has stored every row already handed back, and shutting Ray down
+stops the tasks in flight.
 """
 from __future__ import annotations
 
@@ -35,6 +36,14 @@ LOCALHOST = "127.0.0.1"
 SINGLE_MACHINE = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"   # 0: Ray keeps a loopback node address (module docstring)
 WAIT_S = 0.5              # ray.wait timeout: how long a Ctrl-C may wait to be seen
 WINDOW_PER_WORKER = 2     # tasks in flight per worker: one running, one ready to start
+RELATIVE_COST = {"mpca": 1.8}   # worker time per simulated second against the static allocators' 1 (the 1000-case
+# campaign: MPCA 9.8 s per 50 s run, MOIC 5.4 s)
+
+
+def longest_first(jobs: Iterable[Job]) -> list[Job]:
+    """The jobs by expected cost, longest first (otherwise in their order): the last to finish is then a short one,
+    so the workers run out of work together instead of one waiting for another's long last run."""
+    return sorted(jobs, key=lambda job: -job.case.duration_s * RELATIVE_COST.get(job.allocator, 1.0))
 
 
 @dataclass(frozen=True)
@@ -101,7 +110,7 @@ def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Calla
     ray = _ray()
     remote = ray.remote(num_cpus=1, max_retries=1)(result_row)
     vehicle_ref = ray.put(vehicle)
-    queue, pending = iter(jobs), {}
+    queue, pending = iter(longest_first(jobs)), {}
     main = threading.current_thread() is threading.main_thread()   # signal handlers live in the main thread
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
     try:
