@@ -229,7 +229,7 @@ def campaign_command(*args: str) -> list[str]:
 
 def test_a_campaign_interrupted_then_killed_resumes_to_the_same_rows(processes, tmp_path):
     path = tmp_path / "stops.toml"
-    path.write_text('[campaign]\nname = "stops"\nallocators = ["mpca", "moic"]\nduration_s = 4.0\n'
+    path.write_text('[campaign]\nname = "stops"\nallocators = ["mpca", "moic"]\nduration_s = 10.0\n'
                     '[grid]\nfailure_surface = ["right_tail", "left_flap"]\nfailure_time_s = [1.0]\n'
                     'lock_position_deg = [-6.0, -2.0, 2.0, 6.0]\ndelay_steps = [0, 1]\n')
     plan = plan_campaign(load_campaign_file(path))

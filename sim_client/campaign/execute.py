@@ -96,8 +96,16 @@ def stop_ray() -> None:
         ray.shutdown()
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
+class _Interrupt:
+    """A signal handler for SIGINT and SIGTERM that notes the stop and raises KeyboardInterrupt: the loop also checks
+    the note, so a stop is not lost where a library catches the exception (and a later step carries on)."""
+
+    def __init__(self):
+        self.requested = False
+
+    def __call__(self, signum, frame):
+        self.requested = True
+        raise KeyboardInterrupt
 
 
 def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Callable[[dict], None],
@@ -112,9 +120,10 @@ def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Calla
     vehicle_ref = ray.put(vehicle)
     queue, pending = iter(longest_first(jobs)), {}
     main = threading.current_thread() is threading.main_thread()   # signal handlers live in the main thread
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main else None
+    interrupt = _Interrupt()
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
     try:
-        while True:
+        while not interrupt.requested:
             while len(pending) < WINDOW_PER_WORKER * concurrency and (job := next(queue, None)) is not None:
                 pending[remote.remote(job.case, job.allocator, vehicle_ref, campaign)] = job
             if not pending:
@@ -127,10 +136,11 @@ def run_jobs(jobs: Iterable[Job], vehicle: Vehicle, campaign: str, on_row: Calla
                 except Exception as err:  # noqa: BLE001  (the task died: a result of the campaign)
                     row = failed_row(job.case, job.allocator, campaign, vehicle.m, f"{type(err).__name__}: {err}")
                 on_row(row)
+        return False
     except KeyboardInterrupt:
         # No ray.cancel: force-cancelling a task whose reply is on its way crashed the driver in Ray 2.61 ("Tried
         # to complete task that was not pending"). The caller shuts Ray down, which stops what is in flight.
         return False
     finally:
-        if main:
-            signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
