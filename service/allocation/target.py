@@ -38,7 +38,8 @@ Readings of the paper:
   that cost 3.7× the nominal pitch-rate MSE with the right flap locked (8.1e-8 against 2.1e-8).
 - G between matrix refreshes (eq. 10-11 hold C_k = G(θ_k) C_act): K and H are rewritten only when G moves by
   more than ``MPCASettings.effectiveness_refresh_change`` (1 %; 0.1 % when the chatter below was measured), so
-  between refreshes they hold an older G_used. Each step the preview is corrected by the difference (:func:`current_effectiveness_reference`):
+  between refreshes they hold an older G_used. Each step the preview is corrected by the difference
+  (:func:`current_effectiveness_reference`):
   r_i − (G(θ_k) − G_used) δ̂_i, with δ̂ the last plan's positions, so the target meets the preview through
   the present G to first order, as the paper's K_k does, and a refresh no longer steps the model.
 
