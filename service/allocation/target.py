@@ -87,11 +87,11 @@ WELL_CONDITIONED = 1e-6   # smallest/largest Cholesky pivot of KW⁻¹Kᵀ (cond
 
 
 def weighted_right_inverse(k: np.ndarray, w_inv: np.ndarray) -> tuple[np.ndarray, bool]:
-    """(W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹, exact) for a 0/1 diagonal W⁻¹ (``w_inv``): the minimum-energy input map of u^p, the paper's
-    weighted pseudo-inverse. By a Cholesky factorisation of KW⁻¹Kᵀ (3N × 3N), a tenth of the cost of an SVD of K,
-    which a refresh of G pays (on JSBSim's F-22, every other step); where KW⁻¹Kᵀ is singular (an axis the free
-    surfaces cannot move) or nearly so, the pseudo-inverse W⁻¹(KW⁻¹)⁺, its limit. ``exact``: the first case, in
-    which K u^p meets the preview exactly."""
+    """(W⁻¹Kᵀ(KW⁻¹Kᵀ)⁻¹, exact) for a 0/1 diagonal W⁻¹ (``w_inv``): the minimum-energy input map of u^p, the
+    paper's weighted pseudo-inverse. By a Cholesky factorisation of KW⁻¹Kᵀ (3N × 3N), a tenth of the cost of an
+    SVD of K, which every refresh of G pays; where KW⁻¹Kᵀ is singular (an axis the free surfaces cannot move) or
+    nearly so, the pseudo-inverse W⁻¹(KW⁻¹)⁺, its limit. ``exact``: the first case, in which K u^p meets the
+    preview exactly."""
     kw = k * w_inv
     try:
         factor = cho_factor(kw @ k.T)
@@ -109,7 +109,8 @@ def current_effectiveness_reference(reference: np.ndarray, planned_positions: np
     ``reference`` (eq. 10-11 with C_k = G(θ_k) C_act): r_i − (G(θ_k) − G_used) δ̂_i, i = 1..N (N, 3).
 
     Exact to first order in the drift: G(θ_k)δ_i = G_used δ_i + (G(θ_k) − G_used)(δ̂_i + (δ_i − δ̂_i)), and the
-    term left out is (≤ the refresh change, 1 %) × (how far the new plan moves from the last). ``planned_positions`` δ̂ (N, m):
+    term left out is (≤ the refresh change, 1 %) × (how far the new plan moves from the last).
+    ``planned_positions`` δ̂ (N, m):
     the last target's positions shifted one step (its last held), or x^r_0's where there is no plan yet."""
     return reference - planned_positions @ (g_now - g_used).T
 
@@ -171,7 +172,8 @@ class TargetProblem:
         per_step(qp.ub, self.r_u, m, N)[:] = u_hi
         self._x_lo, self._x_hi = np.tile(x_lo, N), np.tile(x_hi, N)
 
-    def update(self, x_start: np.ndarray, reference: np.ndarray, limits: tuple, preferred_rad: np.ndarray) -> np.ndarray:
+    def update(self, x_start: np.ndarray, reference: np.ndarray, limits: tuple,
+               preferred_rad: np.ndarray) -> np.ndarray:
         """Write step k's vectors from x^r_0 and the preview r_{k+1..k+N} (N, 3), after :meth:`configure` with
         these tightened ``limits``; returns the u^p (N, m) of eq. 12 it used (:meth:`preferred_input`)."""
         qp, s = self.qp, self.settings

@@ -126,16 +126,16 @@ class TrackingProblem:
 
     def _unconstrained_maps(self, q_i: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, ...]:
         """(U, X, Y, V) with ū = U x̄_0, x̄ = X x̄_0 the minimiser of eq. 17 subject to eq. 9's model alone, Y x̄_0
-        the model rows' multipliers and x̄_0ᵀ V x̄_0 its cost: the finite-horizon LQ solution by the backward Riccati recursion from S_N = Ψ,
-        S_i = Q_i + AᵀS_{i+1}(A − B K_i), K_i = (R + BᵀS_{i+1}B)⁻¹BᵀS_{i+1}A, ū_i = −K_i x̄_i."""
+        the model rows' multipliers and x̄_0ᵀ V x̄_0 its cost: the finite-horizon LQ solution by the backward
+        Riccati recursion from S_N = Ψ, S_i = Q_i + AᵀS_{i+1}(A − B K_i), K_i = (R + BᵀS_{i+1}B)⁻¹BᵀS_{i+1}A,
+        ū_i = −K_i x̄_i."""
         a, b, N = self.model.a, self.model.b, self.horizon
         r = self.settings.input_weight * np.eye(self.model.m)
         s, gains = psi, [None] * N
         for i in reversed(range(N)):
             bs = b.T @ s
             gains[i] = np.linalg.solve(r + bs @ b, bs @ a)
-            closed = a - b @ gains[i]
-            s_next, s = s, (q_i if i > 0 else 0.0) + a.T @ s @ closed
+            s = (q_i if i > 0 else 0.0) + a.T @ s @ (a - b @ gains[i])   # S_i; at i = 0 the cost-to-go less Q
         x, inputs, states = np.eye(a.shape[0]), [], []
         for gain in gains:
             inputs.append(-gain @ x)
