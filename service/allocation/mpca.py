@@ -157,7 +157,7 @@ class MPCA:
         fixed = np.zeros(self.vehicle.m, dtype=bool)   # surfaces that no longer follow commands
         for f in self.state.failures.failures:
             fixed[f.surface] = f.kind in (FailureKind.LOCKED, FailureKind.FLOATING)
-        self.target.configure(g, c["scale"], c["limits"], fixed)
+        self.target.configure(g, c["scale"], c["limits"], fixed, self.vehicle.preferred_rad)
         refresh = self._configured is None or self._configured["failures"] != c["failures"]
         self.tracking.configure(g, c["scale"], lower, upper, c["x_lower"], c["x_upper"], refresh)
         self._configured, self._refresh_due = c, None
@@ -171,8 +171,9 @@ class MPCA:
         m = self.vehicle.m
         for f in self.state.failures.failures:
             if f.kind in (FailureKind.LOCKED, FailureKind.FLOATING):
-                start[f.surface] = np.clip(x_k[f.surface], x_lower[f.surface], x_upper[f.surface])
-                start[m + f.surface] = 0.0
+                j = f.surface
+                start[j] = min(max(x_k[j], x_lower[j]), x_upper[j])
+                start[m + j] = 0.0
         return start
 
     def step(self, demand: Demand) -> AllocationResult:
@@ -189,8 +190,8 @@ class MPCA:
             plan = np.broadcast_to(x_r0[:v.m], (N, v.m)) if plan is None else plan
             target_reference = current_effectiveness_reference(reference, plan, g_now, c["g"])
 
-        preferred = self.target.update(x_r0, target_reference, c["limits"], v.preferred_rad)
-        exact = self.target.unconstrained_solution(preferred) if self._unconstrained_first else None
+        self.target.update(x_r0, target_reference)
+        exact = self.target.unconstrained_solution() if self._unconstrained_first else None
         target = self._solve("target", exact)
         if target.status == SolveStatus.FAILED:
             return self._hold(demand, g_now, lower, upper, target.status, target.iterations)

@@ -140,11 +140,22 @@ class TargetProblem:
         p.add_diagonal(self.xs0, self.xs0, np.full(nx * N, 2 * s.state_slack_weight))
         p_matrix, slots = p.build()
         self._hessian = RepeatedBlock([slots[hessian_key]])
-        self.qp = QuadraticProgram(P=p_matrix, q=np.zeros(n), A=matrix, lb=np.full(rows, -INFINITY),
-                                   ub=np.full(rows, INFINITY))
+        self._qp = QuadraticProgram(P=p_matrix, q=np.zeros(n), A=matrix, lb=np.full(rows, -INFINITY),
+                                    ub=np.full(rows, INFINITY))
         self._k = self._h = None     # K = S_y C̄ Gamma, H = S_y C̄ Phi for the G in use
         self._fixed = np.zeros(m, dtype=bool)   # surfaces that no longer follow commands (configure)
         self._free = np.zeros(nx * N)   # Phi x^r_0 of the last update
+        self._exact = None     # the affine map of the exact u^p and its trajectory (configure), where there is one
+        self._step = None      # (x^r_0, preview, u^p) of the last update, while its vectors are unwritten
+        self._exact_z = None   # the last unconstrained solution's z (its trajectory is in _stacked)
+
+    @property
+    def qp(self) -> QuadraticProgram:
+        """The QP, with step k's vectors q, lb, ub written: :meth:`update` leaves them to the first use, since a
+        step that ends on the unconstrained solution needs none of them."""
+        if self._step is not None:
+            self._write_vectors()
+        return self._qp
 
     def tightened_limits(self, u_lower: np.ndarray, u_upper: np.ndarray):
         """(u_lo, u_hi, x_lo, x_hi) after the Δ of eq. 13, for the given (failure-adjusted) position limits."""
@@ -155,12 +166,15 @@ class TargetProblem:
         x_hi = np.concatenate([u_upper - du, rate * (1 - 2 * f)])
         return u_lower + du, u_upper - du, x_lo, x_hi
 
-    def configure(self, g: np.ndarray, scale: np.ndarray, limits: tuple, fixed: np.ndarray | None = None) -> None:
+    def configure(self, g: np.ndarray, scale: np.ndarray, limits: tuple, fixed: np.ndarray | None = None,
+                  preferred_rad: np.ndarray | None = None) -> None:
         """Write what changes only with G (refreshed) or the limits (failures): the Hessian block
         2(P_r KᵀK + R_r I) with K = S_y C̄ Gamma, and the tightened ``limits`` from :meth:`tightened_limits`.
         ``fixed`` (m,) marks the surfaces that no longer follow commands (locked, floating): the minimum-energy
-        u^p leaves them at their lock (W⁻¹ = 0 on them)."""
-        qp, N, m, s = self.qp, self.horizon, self.model.m, self.settings
+        u^p leaves them at their lock (W⁻¹ = 0 on them). ``preferred_rad`` δ_p (m,; 0 without): u_0 of eq. 12
+        (:meth:`preferred_input`)."""
+        qp, N, m, s = self._qp, self.horizon, self.model.m, self.settings
+        self._step = None
         self._fixed = np.zeros(m, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
@@ -171,22 +185,53 @@ class TargetProblem:
         per_step(qp.lb, self.r_u, m, N)[:] = u_lo
         per_step(qp.ub, self.r_u, m, N)[:] = u_hi
         self._x_lo, self._x_hi = np.tile(x_lo, N), np.tile(x_hi, N)
+        preferred = np.zeros(m) if preferred_rad is None else preferred_rad
+        self._base = np.tile(np.where(self._fixed, 0.5 * (u_lo + u_hi), np.clip(preferred, u_lo, u_hi)), N)
+        exact = s.preferred_input == PreferredInput.MIN_ENERGY and self._k_pinv_exact
+        self._exact = self._exact_map(np.tile(u_lo, N), np.tile(u_hi, N)) if exact else None
 
-    def update(self, x_start: np.ndarray, reference: np.ndarray, limits: tuple,
-               preferred_rad: np.ndarray) -> np.ndarray:
-        """Write step k's vectors from x^r_0 and the preview r_{k+1..k+N} (N, 3), after :meth:`configure` with
-        these tightened ``limits``; returns the u^p (N, m) of eq. 12 it used (:meth:`preferred_input`)."""
-        qp, s = self.qp, self.settings
-        self._free = self._phi @ x_start
-        residual = (reference * self._scale).ravel() - self._h @ x_start       # S_y r_k of eq. 11
-        preferred = self.preferred_input(limits, residual, preferred_rad)
+    def _exact_map(self, u_lo: np.ndarray, u_hi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(M, c, lo, hi): [u^p; x^r_1..x^r_N] = c + M [r; x^r_0] for the minimum-energy u^p of eq. 12 and its
+        trajectory by eq. 10, where K u^p meets the preview exactly, with the tightened limits (eq. 11, 13) of
+        both stacked the same way. u^p = u_0 + K⁺(S_y r − H x^r_0 − K u_0) and x^r = Phi x^r_0 + Gamma u^p are
+        affine in (r, x^r_0), so the step needs one product for both and one comparison."""
+        pinv, gamma = self._k_pinv, self._gamma
+        on_preview = pinv * np.tile(self._scale, self.horizon)     # K⁺ S_y
+        on_start = -pinv @ self._h                                # −K⁺ H
+        offset = self._base - pinv @ (self._k @ self._base)
+        matrix = np.block([[on_preview, on_start], [gamma @ on_preview, self._phi + gamma @ on_start]])
+        return (matrix, np.concatenate([offset, gamma @ offset]), np.concatenate([u_lo, self._x_lo]),
+                np.concatenate([u_hi, self._x_hi]))
+
+    def update(self, x_start: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Step k from x^r_0 and the preview r_{k+1..k+N} (N, 3), after :meth:`configure`; returns the u^p (N, m)
+        of eq. 12 (:meth:`preferred_input`). The vectors q, lb, ub are written when :attr:`qp` is next used."""
+        self._free, self._exact_z = self._phi @ x_start, None
+        if self._exact is None:
+            preferred = self.preferred_input(self._residual(x_start, reference))
+        else:
+            matrix, offset = self._exact[:2]
+            self._stacked = offset + matrix @ np.concatenate((reference.ravel(), x_start))
+            preferred = self._stacked[:self.xs0].reshape(self.horizon, -1)
+        self._step = (x_start, reference, preferred)
+        return preferred
+
+    def _residual(self, x_start: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """S_y r_k of eq. 11: the scaled preview less the free response H x^r_0."""
+        return (reference * self._scale).ravel() - self._h @ x_start
+
+    def _write_vectors(self) -> None:
+        """q, lb, ub of the last :meth:`update`: q = −2(P_r Kᵀ S_y r_k + R_r u^p), and the state limits less Phi x^r_0."""
+        qp, s = self._qp, self.settings
+        x_start, reference, preferred = self._step
+        residual = self._residual(x_start, reference)
         qp.q[self.u0:self.xs0] = -2 * (s.output_slack_weight * self._k.T @ residual
                                        + s.input_weight * preferred.ravel())
         np.subtract(self._x_lo, self._free, out=qp.lb[self.r_x:])
         np.subtract(self._x_hi, self._free, out=qp.ub[self.r_x:])
-        return preferred
+        self._step = None
 
-    def preferred_input(self, limits: tuple, residual: np.ndarray, preferred_rad: np.ndarray) -> np.ndarray:
+    def preferred_input(self, residual: np.ndarray) -> np.ndarray:
         """u^p (N, m) of eq. 12 for the scaled preview residual r_k = S_y r − H x^r_0 (eq. 11).
 
         ``MIN_ENERGY`` (default): the paper's weighted minimum-energy input taken about the preferred
@@ -194,36 +239,37 @@ class TargetProblem:
         it meets the preview exactly with the surfaces that can move, so R_r only resolves the redundancy and a
         reachable demand is met with no output error (with u^p = δ_p the quadratic output penalty is a ridge
         regression against R_r and leaves a steady error). ``PREFERRED``: u^p = u_0 (the paper's "u^p = 0").
-        u_0 = δ_p clipped into the tightened box; on a fixed surface the centre of its band (where it is)."""
-        centre = 0.5 * (limits[0] + limits[1])
-        u_0 = np.where(self._fixed, centre, np.clip(preferred_rad, limits[0], limits[1]))
-        base = u_0[None, :].repeat(self.horizon, axis=0)
-        if self.settings.preferred_input == PreferredInput.PREFERRED:
-            return base
-        return base + (self._k_pinv @ (residual - self._k @ base.ravel())).reshape(self.horizon, -1)
+        u_0 = δ_p clipped into the tightened box; on a fixed surface the centre of its band (where it is).
+        Where K u^p meets the preview exactly, :meth:`update` takes the same u^p from :meth:`_exact_map`."""
+        base = self._base
+        if self.settings.preferred_input == PreferredInput.MIN_ENERGY:
+            base = base + self._k_pinv @ (residual - self._k @ base)
+        return base.reshape(self.horizon, -1)
 
-    def unconstrained_solution(self, preferred: np.ndarray) -> QPSolution | None:
-        """The QP's optimum z = [u^p | 0] when no constraint is active there, else None (after :meth:`update`
-        with this ``preferred`` u^p, the minimum-energy one).
+    def unconstrained_solution(self) -> QPSolution | None:
+        """The QP's optimum z = [u^p | 0] when no constraint is active there, else None (after :meth:`update`).
 
         The cost of eq. 12 is zero at u^r = u^p, x^s = 0 when K u^p meets the preview exactly (``MIN_ENERGY``
         with K W⁻¹Kᵀ well conditioned): that is its unconstrained minimiser (paper §III.E's "unconstrained MPCA
         problem"). Where u^p lies in the tightened box and its trajectory Phi x^r_0 + Gamma u^p within the
         tightened state limits (eq. 11, 13 with x^s = 0), no constraint is active and it is the QP's exact
-        optimum, found without an iteration."""
-        if self.settings.preferred_input != PreferredInput.MIN_ENERGY or not self._k_pinv_exact:
+        optimum, found without an iteration. Its objective ½zᵀPz + qᵀz is then −(P_r‖S_y r_k‖² + R_r‖u^p‖²)
+        (eq. 12's zero less the constant the QP leaves out)."""
+        if self._exact is None:
             return None
-        qp, u = self.qp, preferred.ravel()
-        if not within(u, qp.lb[self.r_u:self.r_x], qp.ub[self.r_u:self.r_x]) \
-                or not within(self._gamma @ u, qp.lb[self.r_x:], qp.ub[self.r_x:]):   # Phi x^r_0 is in lb, ub
+        lo, hi = self._exact[2:]
+        if not within(self._stacked, lo, hi):
             return None
-        z = np.zeros(qp.n)
+        s, u = self.settings, self._stacked[:self.xs0]
+        residual = self._residual(*self._step[:2])
+        z = self._exact_z = np.zeros(self._qp.n)
         z[self.u0:self.xs0] = u
-        return QPSolution(z=z, y=np.zeros(qp.lb.size), status=SolveStatus.SOLVED, iterations=0,
-                          objective=float(0.5 * qp.q @ z))   # ½zᵀPz + qᵀz = ½qᵀz where Pz = −q
+        return QPSolution(z=z, y=np.zeros(self._qp.lb.size), status=SolveStatus.SOLVED, iterations=0,
+                          objective=-float(s.output_slack_weight * residual @ residual + s.input_weight * u @ u))
 
     def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u^r (N, m), x^r_1..x^r_N (N, 2m)) from a solution, the states by eq. 10 from the last x^r_0."""
         N, m = self.horizon, self.model.m
         u = z[self.u0:self.xs0]
-        return u.reshape(N, m), (self._free + self._gamma @ u).reshape(N, 2 * m)
+        x = self._stacked[self.xs0:] if z is self._exact_z else self._free + self._gamma @ u   # the same, computed
+        return u.reshape(N, m), x.reshape(N, 2 * m)

@@ -100,8 +100,17 @@ class TrackingProblem:
         lb, ub = np.full(rows, -INFINITY), np.full(rows, INFINITY)
         lb[self.r_dyn:self.r_u] = ub[self.r_dyn:self.r_u] = 0.0  # model rows; the first block gets A x̄_0
         lb[self.r_e:] = 0.0
-        self.qp = QuadraticProgram(P=p_matrix, q=q, A=matrix, lb=lb, ub=ub)
+        self._qp = QuadraticProgram(P=p_matrix, q=q, A=matrix, lb=lb, ub=ub)
         self._g_terminal = None
+        self._step = None   # (x̄_0, [u^r; x^r]) of the last update, while its bounds are unwritten
+
+    @property
+    def qp(self) -> QuadraticProgram:
+        """The QP, with step k's bounds written: :meth:`update` leaves them to the first use, since a step that
+        ends on the unconstrained solution needs none of them."""
+        if self._step is not None:
+            self._write_bounds()
+        return self._qp
 
     def _needs_new_terminal(self, g: np.ndarray) -> bool:
         if self._g_terminal is None:
@@ -114,7 +123,8 @@ class TrackingProblem:
         """Write what changes only with G (refreshed) or the limits: Q_i, the hard input and soft state limits,
         and Ψ when G moved by more than ``terminal_refresh_change`` since it was last computed or on
         ``refresh_terminal`` (a failure); then the unconstrained solution's maps for these weights."""
-        qp = self.qp
+        qp, N = self._qp, self.horizon
+        self._step = None
         q_i = _state_weight(scale[:, None] * g, self.model, self.settings)
         self._q_block.write(qp.P, 2 * q_i)
         if refresh_terminal or self._needs_new_terminal(g):
@@ -122,7 +132,11 @@ class TrackingProblem:
             self._psi_block.write(qp.P, 2 * self._psi)
             self._g_terminal = g.copy()
         self._limits = (u_lower, u_upper, x_lower, x_upper)
-        self._free_maps = self._unconstrained_maps(q_i, self._psi)
+        u_map, x_map, y_map, value = self._unconstrained_maps(q_i, self._psi)
+        # ū and x̄ stacked as the target's [u^r; x^r], so that ū + u^r and x̄ + x^r are checked in one comparison
+        self._free_maps = (np.vstack([u_map, x_map]), y_map, value,
+                           np.concatenate([np.tile(u_lower, N), np.tile(x_lower, N)]),
+                           np.concatenate([np.tile(u_upper, N), np.tile(x_upper, N)]))
 
     def _unconstrained_maps(self, q_i: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, ...]:
         """(U, X, Y, V) with ū = U x̄_0, x̄ = X x̄_0 the minimiser of eq. 17 subject to eq. 9's model alone, Y x̄_0
@@ -151,25 +165,32 @@ class TrackingProblem:
     def unconstrained_solution(self) -> QPSolution | None:
         """The QP's exact optimum when no inequality is active at the model-constrained minimiser (after
         :meth:`update`), else None: ū = U x̄_0, x̄ = X x̄_0, ε = 0 (paper §III.E's "unconstrained MPCA problem"),
-        kept where it meets the hard input limits and the soft state limits without slack. In the closed loop
-        whose actuators match the model, x̄_0 is zero to rounding and so is the answer."""
-        u_map, x_map, y_map, value = self._free_maps
-        qp = self.qp
-        u, x = u_map @ self._x_error, x_map @ self._x_error
-        if not within(u, qp.lb[self.r_u:self.r_xu], qp.ub[self.r_u:self.r_xu]) \
-                or not within(x, qp.lb[self.r_xl:self.r_e], qp.ub[self.r_xu:self.r_xl]):
+        kept where it meets the hard input limits and the soft state limits without slack (ū + u^r and x̄ + x^r
+        within the limits). In the closed loop whose actuators match the model, x̄_0 is zero to rounding and so
+        is the answer."""
+        free, y_map, value, lower, upper = self._free_maps
+        x_error, reference = self._step
+        error = free @ x_error
+        if not within(error + reference, lower, upper):
             return None
+        qp = self._qp
         z, y = np.zeros(qp.n), np.zeros(qp.lb.size)
-        z[self.u0:self.x0], z[self.x0:self.ep0] = u, x
-        y[self.r_dyn:self.r_u] = y_map @ self._x_error
+        z[self.u0:self.ep0] = error
+        y[self.r_dyn:self.r_u] = y_map @ x_error
         return QPSolution(z=z, y=y, status=SolveStatus.SOLVED, iterations=0,
-                          objective=float(self._x_error @ value @ self._x_error))
+                          objective=float(x_error @ value @ x_error))
 
     def update(self, x_error: np.ndarray, x_reference: np.ndarray, u_reference: np.ndarray) -> None:
-        """Write step k's vectors: x̄_0 = x_k − x^r_0, the target x^r_1..x^r_N (N, 2m) and u^r (N, m)."""
-        qp, nx, N, m = self.qp, 2 * self.model.m, self.horizon, self.model.m
+        """Step k from x̄_0 = x_k − x^r_0, the target x^r_1..x^r_N (N, 2m) and u^r (N, m); the bounds are written
+        when :attr:`qp` is next used."""
+        self._step = (x_error, np.concatenate((u_reference.ravel(), x_reference.ravel())))
+
+    def _write_bounds(self) -> None:
+        """The last :meth:`update`'s bounds: A x̄_0 on the first model rows, the limits less the target."""
+        qp, nx, N, m = self._qp, 2 * self.model.m, self.horizon, self.model.m
         u_lower, u_upper, x_lower, x_upper = self._limits
-        self._x_error = x_error
+        (x_error, reference), self._step = self._step, None
+        u_reference, x_reference = reference[:m * N].reshape(N, m), reference[m * N:].reshape(N, nx)
         qp.lb[self.r_dyn:self.r_dyn + nx] = qp.ub[self.r_dyn:self.r_dyn + nx] = self.model.a @ x_error
         np.subtract(u_lower, u_reference, out=per_step(qp.lb, self.r_u, m, N))
         np.subtract(u_upper, u_reference, out=per_step(qp.ub, self.r_u, m, N))
