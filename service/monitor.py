@@ -34,6 +34,8 @@ from .allocator import DemandError, build_method, check_demand
 PRIMARY_SHARE = 0.5       # of the budget the first stage may use before the next must answer instead
 SOLVER_LIMIT_MARGIN = 0.8  # the solvers' own time limit: this fraction of the stage's share (set-up and checks)
 STALE_PERIODS = 5         # no demand for this many periods: hold and flag STALE
+_INACCURATE, _SATURATED = int(StatusFlags.SOLVER_INACCURATE), int(StatusFlags.SATURATED)
+_FAILURE_ACTIVE, _DEADLINE_MISS = int(StatusFlags.FAILURE_ACTIVE), int(StatusFlags.DEADLINE_MISS)
 
 
 @dataclass(frozen=True)
@@ -236,23 +238,24 @@ class StepMonitor:
             result, method, flags = self._hold(demand), Method.HOLD, StatusFlags.FAILURE_UNCONFIRMED
         else:
             result, method, flags = self._run_chain(demand, arrival_s, lockstep)
+        flags = int(flags)   # the bits as an int until the outcome: IntFlag's operators cost ~1 µs each
         if result.status == SolveStatus.INACCURATE:
-            flags |= StatusFlags.SOLVER_INACCURATE
-        if np.any(result.saturation):
-            flags |= StatusFlags.SATURATED
+            flags |= _INACCURATE
+        if result.saturation.any():
+            flags |= _SATURATED
         if self.failure_mask:
-            flags |= StatusFlags.FAILURE_ACTIVE
+            flags |= _FAILURE_ACTIVE
         self.last_command = result.command_rad
         elapsed = self.clock() - arrival_s
         if elapsed > self.budget_s:
             self.counters.deadline_misses += 1
-            flags |= StatusFlags.DEADLINE_MISS
+            flags |= _DEADLINE_MISS
         self.counters.steps += 1
         self.counters.answered += 1
         self._remember(elapsed)
         self.last_time_usec = time_usec
         return StepOutcome(run_id, sequence, time_usec, result.command_rad, result.unallocated, result.saturation,
-                           method, flags, result.iterations, elapsed)
+                           method, StatusFlags(flags), result.iterations, elapsed)
 
     def _refuse(self, cause: RejectCause, reason: str) -> None:
         self.reject(cause, is_demand=True)
@@ -271,7 +274,7 @@ class StepMonitor:
             share_s = stage.share * self.budget_s
             stage.method.set_time_limit(None if lockstep or last else SOLVER_LIMIT_MARGIN * share_s)
             result = stage.method.step(demand)
-            usable = result.status in USABLE and bool(np.all(np.isfinite(result.command_rad)))
+            usable = result.status in USABLE and bool(np.isfinite(result.command_rad).all())
             if usable and (last or lockstep or self.clock() - arrival_s <= share_s):
                 answered = stage
                 break
