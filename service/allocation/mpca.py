@@ -84,6 +84,7 @@ class MPCA:
         The solvers are made anew too, so a reset allocator computes exactly what a new one would. Reported
         failures stay in force: they describe the vehicle, not the run (as in MOIC)."""
         self.target_solver, self.tracking_solver = self._make_solver(), self._make_tracking_solver()
+        self._solvers_set_up = False
         self._configured = self._time_limit = self._refresh_due = None   # _refresh_due: (G, lower, upper)
         self._unsent_matrices = {"target": True, "tracking": True}  # matrices written since each back end solved
         m = self.vehicle.m
@@ -99,8 +100,10 @@ class MPCA:
         answer is out)."""
         if self._refresh_due is not None:
             self._write_matrices(*self._refresh_due)
-        self.target_solver.prepare(self.target.qp)
-        self.tracking_solver.prepare(self.tracking.qp)
+        if not self._solvers_set_up:   # once per pair of back ends (each sets up only once anyway)
+            self.target_solver.prepare(self.target.qp)
+            self.tracking_solver.prepare(self.tracking.qp)
+            self._solvers_set_up = True
 
     def follow(self, command_rad: np.ndarray) -> None:
         """Another method answered this step. MPCA keeps its own reference and estimate: the measured actuator
