@@ -22,9 +22,11 @@ vehicle id to become free.
 """
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,6 +81,18 @@ class LinkStats:
                 "allocator_losses": self.allocator_losses, "answered": int(latencies.size),
                 "unconfirmed": self.unconfirmed, "failure_resends": self.failure_resends,
                 "locked_out": self.locked_out, "resumed_after_back_ms": [round(s * 1e3, 1) for s in resumed]} | spread
+
+
+@contextmanager
+def collector_paused():
+    """The cyclic garbage collector off for the block (and back on after it if it was on)."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 class TransportLink:
@@ -274,8 +288,11 @@ class TransportLink:
         return result
 
     def _await_command(self, packet: bytes, deadline: float):
-        """Send the demand and wait for its command: (report, received time), or why the last command is held."""
-        with self._reply:
+        """Send the demand and wait for its command: (report, received time), or why the last command is held.
+        The garbage collector is off meanwhile (:func:`collector_paused`): a collection started by the receiving
+        thread's few allocations would otherwise hold the command back (a full one takes milliseconds in a
+        process this size), and the simulator's own work runs it right after instead."""
+        with collector_paused(), self._reply:
             self.send_demand(packet)
             while True:
                 latest = self._latest

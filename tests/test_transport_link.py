@@ -3,6 +3,7 @@ force are re-established after a restart, seen or not, and an unconfirmed answer
 the vehicle id keeps the link from sending. And the Zenoh configuration's precedence (service/zenoh_session.py)."""
 from __future__ import annotations
 
+import gc
 import json
 import time
 
@@ -142,3 +143,25 @@ def test_both_commands_refuse_a_zenoh_config_they_cannot_read(tmp_path, capsys):
     assert "bad.json5" in capsys.readouterr().err
     assert sim_cli.main(["--scenario", "T1-1", "--allocator", "zenoh", "--zenoh-config", str(bad)]) == 2
     assert "bad.json5" in capsys.readouterr().err
+
+
+def test_the_collector_is_off_while_a_command_is_awaited_and_back_on_after():
+    """A collection started by the receiving thread would hold the command back: the link keeps the collector off
+    from sending the demand to receiving its command, and leaves it as it found it (on, or off)."""
+    seen = []
+
+    class Watching(LoopbackLink):
+        def send_demand(self, packet: bytes) -> None:
+            seen.append(gc.isenabled())
+            super().send_demand(packet)
+
+    link = Watching(fresh_server())
+    assert gc.isenabled()
+    link.step(demand(0))
+    assert seen == [False] and gc.isenabled()
+    gc.disable()
+    try:
+        link.step(demand(1))
+        assert seen == [False, False] and not gc.isenabled()
+    finally:
+        gc.enable()

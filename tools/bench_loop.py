@@ -112,9 +112,9 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
     daemon = subprocess.Popen(allocator_command(endpoint, actuators, rt_priority, args), cwd=ROOT)
     report = {"load": load, "rt_priority": rt_priority}
     try:
-        if rt_priority is not None:
-            report["warnings"] = realtime.apply(argparse.Namespace(rt_priority=rt_priority, cpu=args.cpu,
-                                                                   lock_memory=args.lock_memory))
+        # as mpca-sim does in every configuration (the switch interval; the options asked for)
+        report["warnings"] = realtime.apply(argparse.Namespace(rt_priority=rt_priority, cpu=args.cpu,
+                                                               lock_memory=args.lock_memory))
         session = open_session("peer", connect=[endpoint])
         try:
             for clock, duration in (("lockstep", args.lockstep_duration), ("realtime", args.realtime_duration)):
