@@ -26,6 +26,7 @@ log = logging.getLogger("mpca.allocator")
 
 STATUS_PERIOD_S = 0.2      # allocator status at 5 Hz
 GC_EVERY_STEPS = 50        # a young-generation collection after the answer, every this many steps
+GC_OLDER_EVERY = 10        # every this many of those, the next generation too (a full one after 100 young ones)
 
 
 class AllocatorDaemon:
@@ -39,7 +40,9 @@ class AllocatorDaemon:
     ``STALE_PERIODS`` periods, holds the last command and publishes it flagged STALE once a period.
 
     The collector is frozen after the warm-up (what set-up made is never scanned again) and runs only right
-    after an answer is out, a young-generation pass every ``GC_EVERY_STEPS`` steps.
+    after an answer is out, a young-generation pass every ``GC_EVERY_STEPS`` steps, the middle generation with
+    every ``GC_OLDER_EVERY``-th and all of them with every ``GC_OLDER_EVERY``²-th (1 s, 10 s and 100 s at 50 Hz),
+    so that garbage in reference cycles that outlived a young pass is still reclaimed.
     """
 
     def __init__(self, monitor: StepMonitor, period_s: float = SAMPLE_PERIOD_S, telemetry=None):
@@ -49,7 +52,7 @@ class AllocatorDaemon:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._steps_since_gc = 0
+        self._steps_since_gc = self._collections = 0
         self.last_demand_s: float | None = None
         self._stale_published_s: float | None = None
 
@@ -83,7 +86,9 @@ class AllocatorDaemon:
                 self._log_step(outcome)
         self._steps_since_gc += 1
         if self._steps_since_gc >= GC_EVERY_STEPS:
-            gc.collect(0)
+            self._collections += 1
+            older = self._collections % GC_OLDER_EVERY == 0
+            gc.collect(2 if older and self._collections % GC_OLDER_EVERY ** 2 == 0 else 1 if older else 0)
             self._steps_since_gc = 0
 
     def timing(self) -> dict:

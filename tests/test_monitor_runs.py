@@ -166,3 +166,32 @@ def test_a_wire_decoded_demand_steps_without_a_second_check_as_with_it():
     # the check the flag skips is the one that refuses what the wire decoder never lets through
     assert unchecked.step(Demand(y_des=np.full(3, np.nan), effectiveness=G), 1, 99, unchecked.clock.tick()) is None
     assert unchecked.rejection[0] is RejectCause.NOT_FINITE
+
+
+def test_the_daemon_reclaims_cyclic_garbage_that_outlived_a_young_collection():
+    """With automatic collection off (after the warm-up), the daemon collects after its answers: the young
+    generation every GC_EVERY_STEPS steps, the older ones now and then, so a reference cycle that was still
+    alive at a young pass (and so was promoted) is reclaimed once it dies, not kept for the daemon's life."""
+    import gc
+    import weakref
+
+    from mpca.service.daemon import GC_EVERY_STEPS, GC_OLDER_EVERY, AllocatorDaemon
+
+    class Node:
+        pass
+
+    daemon = AllocatorDaemon(StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE)))
+    daemon.start([])
+    try:
+        held = Node()
+        held.me = held                                  # a cycle, alive through the first young pass
+        gone = weakref.ref(held)
+        for _ in range(GC_EVERY_STEPS):
+            daemon._after_step(None)
+        del held
+        for _ in range(GC_EVERY_STEPS * GC_OLDER_EVERY ** 2):
+            daemon._after_step(None)
+        assert gone() is None
+    finally:
+        daemon.stop()
+        gc.unfreeze()
