@@ -3,7 +3,8 @@ of transports (``zenoh_transport``, ``mavlink_endpoint``).
 
 A transport's receiving thread runs the step itself (:meth:`AllocatorDaemon.serve_demand`) under one lock that also
 orders failure reports and commands; a watchdog thread publishes the status to every transport at 5 Hz and, when
-the active run's demands stop for 5 periods, holds the last command and publishes it flagged STALE each period.
+the active run's demands stop for 5 periods, holds the last command and publishes it flagged STALE each period
+(the percentiles of the recent steps it reports are taken outside the step lock).
 """
 from __future__ import annotations
 
@@ -133,11 +134,14 @@ class AllocatorDaemon:
         next_status = time.perf_counter() + STATUS_PERIOD_S
         while not self._stop.wait(self.period_s):
             now = time.perf_counter()
-            with self._lock:
+            timing = None
+            if now >= next_status:   # the percentiles outside the step lock: a demand is not held up by them
+                next_status += STATUS_PERIOD_S
+                timing = self.server.status_timing()
+            with self._lock:         # the rest under it, so statuses go out in the order of what they report
                 went_stale = self._hold_if_stale(now)
-                if now >= next_status:
-                    next_status += STATUS_PERIOD_S
-                    packet = self.server.status_packet()
+                if timing is not None:
+                    packet = self.server.status_packet(timing)
                     for transport in self.transports:
                         transport.publish_status(packet)
             if went_stale:   # the run has ended or paused: set the next run's solvers up now, outside the lock

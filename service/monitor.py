@@ -86,6 +86,38 @@ class Counters:
     stale_holds: int = 0
 
 
+class RecentSamples:
+    """The last ``keep`` rows of ``width`` values (a ring), and their percentiles per column: the status reads them
+    five times a second, so they live in one preallocated array (the percentiles of a list or deque of tuples
+    cost about 1 ms there, under the step lock)."""
+
+    def __init__(self, width: int, keep: int = 500):
+        self._rows = np.zeros((keep, width))
+        self._next = self._count = 0
+
+    def add(self, *row: float) -> None:
+        self._rows[self._next] = row
+        self._next = (self._next + 1) % len(self._rows)
+        self._count = min(self._count + 1, len(self._rows))
+
+    def __len__(self) -> int:
+        return self._count
+
+    def values(self) -> np.ndarray:
+        """The rows kept (oldest not first once the ring has wrapped: order is lost)."""
+        return self._rows[:self._count]
+
+    def percentiles(self, q) -> np.ndarray:
+        """Each column's percentiles at ``q`` (a list: one row per entry), as ``np.percentile`` computes them
+        (linear between the closest ranks), from one sort: a tenth of its time."""
+        ordered = np.sort(self.values(), axis=0)
+        rank = np.asarray(q, dtype=float) / 100.0 * (len(ordered) - 1)
+        below = np.floor(rank).astype(int)
+        above = np.minimum(below + 1, len(ordered) - 1)
+        share = (rank - below)[:, None]
+        return ordered[below] * (1.0 - share) + ordered[above] * share
+
+
 @dataclass(frozen=True)
 class StepOutcome:
     """The answer to one demand (or a stale tick): what to publish."""
@@ -123,7 +155,7 @@ class StepMonitor:
         self.failure_mask = 0
         self._fresh = False
         self.last_time_usec = 0
-        self.compute_times_s: list[float] = []   # recent steps, for p50/p99 in the status
+        self.compute_times = RecentSamples(1)      # the last 500 steps' (10 s at 50 Hz), for p50/p99 in the status
         self.rejection: tuple[RejectCause, str] | None = None   # why the last refused demand was refused
         self.stale_after_s = STALE_PERIODS * SAMPLE_PERIOD_S    # a run without a demand this long is no longer active
         self.last_answered_s: float | None = None                # arrival of the active run's last answered demand
@@ -252,7 +284,7 @@ class StepMonitor:
             flags |= _DEADLINE_MISS
         self.counters.steps += 1
         self.counters.answered += 1
-        self._remember(elapsed)
+        self.compute_times.add(elapsed)
         self.last_time_usec = time_usec
         return StepOutcome(run_id, sequence, time_usec, result.command_rad, result.unallocated, result.saturation,
                            method, StatusFlags(flags), result.iterations, elapsed)
@@ -323,13 +355,8 @@ class StepMonitor:
                            np.zeros(3), np.zeros(self.vehicle.m, dtype=np.uint8), Method.HOLD, StatusFlags.STALE, 0,
                            0.0)
 
-    def _remember(self, elapsed_s: float) -> None:
-        self.compute_times_s.append(elapsed_s)
-        if len(self.compute_times_s) > 500:   # the status's percentiles cover the last 10 s at 50 Hz
-            del self.compute_times_s[:250]
-
     def compute_percentiles_us(self) -> tuple[int, int]:
-        if not self.compute_times_s:
+        if not len(self.compute_times):
             return 0, 0
-        p50, p99 = np.percentile(self.compute_times_s, [50, 99])
+        p50, p99 = self.compute_times.percentiles([50, 99])[:, 0]
         return int(p50 * 1e6), int(p99 * 1e6)

@@ -11,14 +11,13 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import deque
 
 import numpy as np
 
 from mpca.schemas import wire
 from mpca.schemas.contract import RejectCause, StatusFlags
 
-from .monitor import StepMonitor
+from .monitor import RecentSamples, StepMonitor
 
 log = logging.getLogger("mpca.allocator")
 
@@ -42,25 +41,27 @@ class RateLimitedLog:
 
 
 class StageTimes:
-    """How long each stage of the recent steps took (``wire.STAGES``: decode, allocate, encode, publish)."""
+    """How long each stage of the recent steps took (``wire.STAGES``: decode, allocate, encode, publish), over the
+    last 500 steps (10 s at 50 Hz)."""
 
     def __init__(self, keep: int = 500):
-        self.samples: deque = deque(maxlen=keep)   # the last 10 s at 50 Hz
+        self.samples = RecentSamples(len(wire.STAGES), keep)
 
     def add(self, arrival_s: float, decoded_s: float, answered_s: float, encoded_s: float, published_s: float):
-        self.samples.append((decoded_s - arrival_s, answered_s - decoded_s, encoded_s - answered_s,
-                             published_s - encoded_s))
+        self.samples.add(decoded_s - arrival_s, answered_s - decoded_s, encoded_s - answered_s,
+                         published_s - encoded_s)
 
-    def percentiles_us(self, q: float) -> tuple[int, ...]:
-        if not self.samples:
-            return (0,) * len(wire.STAGES)
-        return tuple(int(v * 1e6) for v in np.percentile(np.array(self.samples), q, axis=0))
+    def percentiles_us(self, qs) -> list[tuple[int, ...]]:
+        """Per percentile in ``qs``, the stages' values in µs (zeros before the first step)."""
+        if not len(self.samples):
+            return [(0,) * len(wire.STAGES) for _ in qs]
+        return [tuple(int(v * 1e6) for v in row) for row in self.samples.percentiles(list(qs))]
 
     def summary(self) -> dict:
         """Per stage: p50, p99, p99.9 and max over the window, in µs (the daemon's timing query)."""
-        if not self.samples:
+        if not len(self.samples):
             return {"steps": 0}
-        values = np.array(self.samples) * 1e6
+        values = self.samples.values() * 1e6
         stages = {name: {"p50_us": float(np.percentile(column, 50)), "p99_us": float(np.percentile(column, 99)),
                          "p999_us": float(np.percentile(column, 99.9)), "max_us": float(column.max())}
                   for name, column in zip(wire.STAGES, values.T)}
@@ -139,12 +140,20 @@ class PacketServer:
             status_flags=int(outcome.flags), iterations=min(outcome.iterations, 0xFFFF),
             compute_time_us=int(outcome.compute_time_s * 1e6)))
 
-    def status_packet(self) -> bytes:
-        c, (p50, p99) = self.monitor.counters, self.monitor.compute_percentiles_us()
+    def status_timing(self) -> tuple:
+        """The recent steps' compute and stage percentiles (µs) the status reports: its costly part, which the
+        daemon reads outside its step lock."""
+        return self.monitor.compute_percentiles_us(), self.stages.percentiles_us((50, 99))
+
+    def status_packet(self, timing: tuple | None = None) -> bytes:
+        """The status message: the counters and failures in force now, with ``timing`` (:meth:`status_timing`,
+        read now without it)."""
+        c = self.monitor.counters
+        (p50, p99), (stage_p50, stage_p99) = self.status_timing() if timing is None else timing
         return wire.encode_status(wire.StatusReport(
             time_usec=int(time.time() * 1e6), steps=c.steps, received=c.received, answered=c.answered,
             rejected=c.rejected, rejected_by_cause=tuple(c.rejected_by_cause), deadline_misses=c.deadline_misses,
             fallbacks=c.fallbacks, stale_holds=c.stale_holds, compute_p50_us=p50, compute_p99_us=p99,
-            stage_p50_us=self.stages.percentiles_us(50), stage_p99_us=self.stages.percentiles_us(99),
+            stage_p50_us=stage_p50, stage_p99_us=stage_p99,
             failure_mask=self.monitor.failure_mask, method=int(self.monitor.primary_method),
             active_run_id=self.monitor.active_run(self.monitor.clock()) or 0))

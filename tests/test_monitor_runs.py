@@ -195,3 +195,21 @@ def test_the_daemon_reclaims_cyclic_garbage_that_outlived_a_young_collection():
     finally:
         daemon.stop()
         gc.unfreeze()
+
+
+def test_recent_samples_keep_the_last_rows_and_give_numpys_percentiles():
+    """The status's ring of recent step times: the last ``keep`` rows only, and per column the percentiles
+    np.percentile gives (its default, linear between the closest ranks), also before the ring is full."""
+    from mpca.service.monitor import RecentSamples
+
+    rng = np.random.default_rng(5)
+    rows = rng.random((730, 4))
+    ring = RecentSamples(4, keep=500)
+    for count, row in enumerate(rows, start=1):
+        ring.add(*row)
+        if count in (1, 2, 7, 499, 500, 501, 730):
+            kept = rows[max(0, count - 500):count]
+            assert len(ring) == len(kept)
+            assert sorted(map(tuple, ring.values())) == sorted(map(tuple, kept))
+            q = [0, 12.5, 50, 99, 99.9, 100]
+            np.testing.assert_allclose(ring.percentiles(q), np.percentile(kept, q, axis=0), rtol=0, atol=1e-15)
