@@ -12,7 +12,6 @@ import logging
 import math
 import time
 
-import numpy as np
 
 from mpca.schemas import wire
 from mpca.schemas.contract import RejectCause, StatusFlags
@@ -61,10 +60,9 @@ class StageTimes:
         """Per stage: p50, p99, p99.9 and max over the window, in µs (the daemon's timing query)."""
         if not len(self.samples):
             return {"steps": 0}
-        values = self.samples.values() * 1e6
-        stages = {name: {"p50_us": float(np.percentile(column, 50)), "p99_us": float(np.percentile(column, 99)),
-                         "p999_us": float(np.percentile(column, 99.9)), "max_us": float(column.max())}
-                  for name, column in zip(wire.STAGES, values.T)}
+        p50, p99, p999, most = self.samples.percentiles([50, 99, 99.9, 100]) * 1e6
+        stages = {name: {"p50_us": float(p50[i]), "p99_us": float(p99[i]), "p999_us": float(p999[i]),
+                         "max_us": float(most[i])} for i, name in enumerate(wire.STAGES)}
         return {"steps": len(self.samples), "stages": stages}
 
 

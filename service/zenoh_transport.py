@@ -65,8 +65,9 @@ class ZenohTransport:
         query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))
 
     def _on_timing_query(self, query) -> None:
-        """Where the time of the recent steps went, per stage (µs percentiles), and the monitor's compute times."""
-        timing = self.daemon.run(self.daemon.timing)
+        """Where the time of the recent steps went, per stage (µs percentiles), and the monitor's compute times
+        (read outside the step lock: a client that asks often does not hold up the steps)."""
+        timing = self.daemon.timing()
         query.reply(keys.timing(self.vehicle_id), json.dumps(timing))
 
     def publish_commands(self, outcome, packet: bytes) -> None:
