@@ -11,7 +11,10 @@ CRC (CRC-16/MCRF4XX with CRC_EXTRA, through ``fastcrc`` as pymavlink uses it):
 - :func:`parse` reads a packet of contiguous, unsigned frames of :data:`FAST_IDS` and returns the same message
   objects (fields, header) as pymavlink's decoder. Anything else (a bad CRC, another id, a signed or truncated
   frame, stray bytes) returns None, and ``wire.parse_packet`` falls back to pymavlink, whose verdicts (the reject
-  causes) stay the reference. ``tests/test_frames.py`` checks both against pymavlink.
+  causes) stay the reference. ``tests/test_frames.py`` checks both against pymavlink;
+- :func:`payloads` takes the same packets as :func:`parse` and returns only their ids and payloads, zero-padded
+  to full size and joined, so that the step path's decoders in ``wire`` read a whole demand bundle or answer with
+  one precompiled ``struct.Struct`` and one ``numpy.frombuffer``, without a message object or a record per frame.
 """
 from __future__ import annotations
 
@@ -43,6 +46,9 @@ _KEYS = {i: tuple((name, start if count == 1 else slice(start, start + count))
 
 # per fast message: its CRC_EXTRA as a byte, its full payload size
 _FAST = {i: (bytes((mav.mavlink_map[i].crc_extra,)), mav.mavlink_map[i].unpacker.size) for i in FAST_IDS}
+# per message of the dialect: its header's last three bytes (the 24-bit id), and its CRC_EXTRA as a byte
+_ID_BYTES = {i: (i.to_bytes(3, "little"), bytes((cls.crc_extra,))) for i, cls in mav.mavlink_map.items()}
+_ZEROS = bytes(255)
 
 
 def _crc(body: bytes, crc_extra: bytes) -> int:
@@ -61,12 +67,13 @@ def _flat(cls, fields) -> list:
 
 
 def frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
-    """One unsigned MAVLink 2 frame of message ``msg_id`` with its full-size ``payload`` (the generated
-    ``unpacker``'s layout): byte for byte what pymavlink's ``pack`` makes."""
+    """One unsigned MAVLink 2 frame of message ``msg_id`` with its full-size
+    ``payload`` (the generated ``unpacker``'s layout): byte for byte what pymavlink's ``pack`` makes."""
     payload = payload.rstrip(b"\x00") or b"\x00"
-    body = _HEADER.pack(mav.PROTOCOL_MARKER_V2, len(payload), 0, 0, seq & 0xFF, sysid, compid, msg_id & 0xFFFF,
-                        msg_id >> 16) + payload
-    return body + _CRC.pack(_crc(memoryview(body)[1:], bytes((mav.mavlink_map[msg_id].crc_extra,))))
+    id_bytes, crc_extra = _ID_BYTES[msg_id]
+    body = bytes((len(payload), 0, 0, seq & 0xFF, sysid, compid)) + id_bytes + payload   # the CRC's span
+    crc = mcrf4xx(crc_extra, mcrf4xx(body, 0xFFFF))
+    return b"\xfd" + body + bytes((crc & 0xFF, crc >> 8))
 
 
 def pack_fields(msg_id: int, fields, seq: int, sysid: int, compid: int) -> bytes:
@@ -112,6 +119,32 @@ def split(data: bytes) -> list[tuple[int, tuple, bytes]] | None:
         frames.append((msg_id, (incompat, compat, mlen, seq, sysid, compid), payload))
         pos = end + _CRC_LEN
     return frames
+
+
+def payloads(data: bytes) -> tuple[tuple[int, ...], bytes] | None:
+    """The message ids of the frames of ``data`` and their payloads, each zero-padded to its full size (as
+    pymavlink pads a payload whose trailing zeros were trimmed), joined in order; None when :func:`split` is.
+    A fixed layout then reads the whole packet with one ``struct.Struct``."""
+    ids, parts, pos, size = [], [], 0, len(data)
+    while pos < size:
+        if size - pos < _HEADER_LEN + _CRC_LEN or data[pos] != mav.PROTOCOL_MARKER_V2 or data[pos + 2]:
+            return None   # cut short, not a MAVLink 2 frame, or signed (incompat flags)
+        mlen = data[pos + 1]
+        msg_id = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
+        end = pos + _HEADER_LEN + mlen
+        fast = _FAST.get(msg_id)
+        if fast is None or end + _CRC_LEN > size:
+            return None
+        crc_extra, full = fast
+        if data[end] | data[end + 1] << 8 != mcrf4xx(crc_extra, mcrf4xx(data[pos + 1:end], 0xFFFF)):
+            return None
+        if mlen >= full:
+            parts.append(data[pos + _HEADER_LEN:pos + _HEADER_LEN + full])
+        else:
+            parts += (data[pos + _HEADER_LEN:end], _ZEROS[:full - mlen])
+        ids.append(msg_id)
+        pos = end + _CRC_LEN
+    return tuple(ids), b"".join(parts)
 
 
 def _frame_bytes(data: bytes):

@@ -28,6 +28,8 @@ Decisions:
 from __future__ import annotations
 
 import math
+import operator
+import struct
 from dataclasses import dataclass
 from enum import Enum, IntFlag
 from typing import Iterable, Sequence
@@ -210,9 +212,12 @@ def _check_m(m: int) -> int:
 
 # ---------------------------------------------------------------------------------------------- demand
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class DemandPacket:
-    """A decoded demand bundle: the step's identity, flight condition θ and the :class:`Demand`."""
+    """A decoded demand bundle: the step's identity, flight condition θ and the :class:`Demand`.
+
+    Read-only by convention, not frozen: one is made per demand on the step path, and a frozen dataclass's
+    ``__init__`` (``object.__setattr__`` per field) costs about 3 µs there, a plain one with slots 0.7 µs."""
 
     run_id: int
     sequence: int
@@ -224,8 +229,12 @@ class DemandPacket:
     failure_mask: int = 0               # bit j: the client takes surface j's reported failure to be in force
 
 
+_NO_THETA = (0.0, 0.0, 0.0)   # θ as the simulator's links send it
+_U32, _U64 = 1 << 32, 1 << 64
+
+
 def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, time_usec: int,
-                  theta: Sequence[float] = (0.0, 0.0, 0.0), new_run: bool = False, lockstep: bool = False,
+                  theta: Sequence[float] = _NO_THETA, new_run: bool = False, lockstep: bool = False,
                   failure_mask: int = 0) -> bytes:
     """The demand-bundle packet: MPCA_EFFECTIVENESS, MPCA_ACTUATOR_STATE (if the demand has one), MPCA_DEMAND.
 
@@ -233,31 +242,55 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
     takes to be in force (bit j: surface j). ValueError for shapes the wire cannot carry (m outside 1..8, preview
     longer than 10, actuator state not 2m) or integers out of range.
     """
-    mask = _check_uint("failure_mask", failure_mask, MAX_SURFACES)
-    seq = _check_uint("sequence", demand.sequence if sequence is None else sequence, 32)
-    run = _check_uint("run_id", run_id, 32)
-    t_us = _check_uint("time_usec", time_usec, 64)
+    seq = demand.sequence if sequence is None else sequence
+    if not (type(failure_mask) is type(seq) is type(run_id) is type(time_usec) is int and 0 <= failure_mask < 256
+            and 0 <= seq < _U32 and 0 <= run_id < _U32 and 0 <= time_usec < _U64):   # else: which one, and why
+        failure_mask = _check_uint("failure_mask", failure_mask, MAX_SURFACES)
+        seq = _check_uint("sequence", seq, 32)
+        run_id = _check_uint("run_id", run_id, 32)
+        time_usec = _check_uint("time_usec", time_usec, 64)
     g = np.asarray(demand.effectiveness, dtype=np.float64)
     if g.ndim != 2 or g.shape[0] != AXES or not 1 <= g.shape[1] <= MAX_SURFACES:
         raise ValueError(f"effectiveness must be (3, m) with 1 <= m <= {MAX_SURFACES}, got {g.shape}")
     m = g.shape[1]
-    y_des = _shaped(demand.y_des, (AXES,), "y_des")
-    theta = _shaped(theta, (3,), "theta")
-    preview = np.zeros((0, AXES)) if demand.preview is None else np.asarray(demand.preview, dtype=np.float64)
-    if preview.ndim != 2 or preview.shape[1] != AXES or preview.shape[0] > MAX_PREVIEW_STEPS:
-        raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW_STEPS}, got {preview.shape}")
+    y_des = _shaped(demand.y_des, (AXES,), "y_des").tolist()
+    theta = _NO_THETA if theta is _NO_THETA else _shaped(theta, (3,), "theta").tolist()
+    n, preview = 0, ()
+    if demand.preview is not None:
+        rows = np.asarray(demand.preview, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] != AXES or rows.shape[0] > MAX_PREVIEW_STEPS:
+            raise ValueError(f"preview must be (n, 3) with n <= {MAX_PREVIEW_STEPS}, got {rows.shape}")
+        n, preview = rows.shape[0], rows.ravel().tolist()
     state = None if demand.actuator_state is None else _shaped(demand.actuator_state, (2 * m,), "actuator_state")
     flags = (_NEW_RUN if new_run else 0) | (_LOCKSTEP if lockstep else 0) | (_HAS_STATE if state is not None else 0)
-    pad = [0.0] * (MAX_SURFACES - m)
-    stamp = (t_us, run, seq)   # each message: (id, its floats in wire order, the integers after them)
-    parts = [(mav.MAVLINK_MSG_ID_MPCA_EFFECTIVENESS, theta.tolist() + [v for row in g.tolist() for v in row + pad], (m,))]
-    if state is not None:
-        values = state.tolist()
-        parts.append((mav.MAVLINK_MSG_ID_MPCA_ACTUATOR_STATE, values[:m] + pad + values[m:] + pad, (m,)))
-    parts.append((mav.MAVLINK_MSG_ID_MPCA_DEMAND, y_des.tolist() + preview.ravel().tolist()
-                  + [0.0] * (AXES * MAX_PREVIEW_STEPS - preview.size), (flags, preview.shape[0], mask)))
-    return b"".join(frames.frame(msg_id, _payload(msg_id, stamp, floats, tail), seq, SIM_SYSID, SIM_COMPID)
-                    for msg_id, floats, tail in parts)
+    floats = [theta, *g.tolist(), y_des, preview] + ([] if state is None else [state[:m].tolist(), state[m:].tolist()])
+    head = (time_usec, run_id, seq, flags, n, failure_mask, m)
+    try:
+        return _bundle_frames(head, *floats)
+    except OverflowError:   # a value beyond float32's range: sent as numpy's cast makes it (±inf)
+        return _bundle_frames(head, *[_f32(part, (len(part),), "floats").tolist() for part in floats])
+
+
+def _bundle_frames(head: tuple, theta, g0, g1, g2, y_des, preview, position=None, rate=None) -> bytes:
+    """The bundle's frames from its integers and its floats (lists, G by rows of m): all three payloads packed
+    with one struct (the generated layouts one after the other, padding as zeros), then framed. OverflowError for
+    a float beyond float32's range, which ``struct`` does not pack."""
+    t_us, run, seq, flags, n, mask, m = head
+    pad, tail = _ZEROS[:MAX_SURFACES - m], _ZEROS[:AXES * (MAX_PREVIEW_STEPS - n)]
+    if position is None:
+        payload = _BUNDLE_STRUCTS[_WITHOUT_STATE].pack(t_us, run, seq, *theta, *g0, *pad, *g1, *pad, *g2, *pad, m,
+                                                       t_us, run, seq, *y_des, *preview, *tail, flags, n, mask)
+        state = b""
+    else:
+        payload = _BUNDLE_STRUCTS[_WITH_STATE].pack(t_us, run, seq, *theta, *g0, *pad, *g1, *pad, *g2, *pad, m,
+                                                    t_us, run, seq, *position, *pad, *rate, *pad, m,
+                                                    t_us, run, seq, *y_des, *preview, *tail, flags, n, mask)
+        state = frames.frame(_ACT, payload[_SIZES[_EFF]:_DEM_BYTE], seq, SIM_SYSID, SIM_COMPID)
+    return (frames.frame(_EFF, payload[:_SIZES[_EFF]], seq, SIM_SYSID, SIM_COMPID) + state
+            + frames.frame(_DEM, payload[-_SIZES[_DEM]:], seq, SIM_SYSID, SIM_COMPID))
+
+
+_ZEROS = (0.0,) * (AXES * MAX_PREVIEW_STEPS)
 
 
 _DEMAND_FLAGS_ALL = sum(int(flag) for flag in DemandFlags)
@@ -327,12 +360,91 @@ def _bundle_ids_ok(parts) -> bool:
 
 
 def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
-    """:func:`decode_demand` of :func:`parse_packet` of ``data``, with the same verdicts, reading well-formed
-    bundles straight from their bytes (``frames.split``): the daemon's path for every demand."""
-    parts = frames.split(bytes(data))
+    """:func:`decode_demand` of :func:`parse_packet` of ``data``, with the same verdicts: the daemon's path for
+    every demand. A valid bundle in the simulator's order is read at once (:func:`_valid_bundle`); any other
+    well-formed one goes through records of its frames (``frames.split``), anything else through pymavlink."""
+    data = bytes(data)
+    m = m if type(m) is int and 1 <= m <= MAX_SURFACES else _check_m(m)
+    packet = _valid_bundle(data, m)
+    if packet is not None:
+        return packet
+    parts = frames.split(data)
     if parts is None or not _bundle_ids_ok(parts):
         return decode_demand(parse_packet(data), m)
-    return _demand({msg_id: frames.record(msg_id, payload) for msg_id, _, payload in parts}, _check_m(m))
+    return _demand({msg_id: frames.record(msg_id, payload) for msg_id, _, payload in parts}, m)
+
+
+_EFF, _ACT, _DEM = _BUNDLE_IDS
+_WITH_STATE, _WITHOUT_STATE = (_EFF, _ACT, _DEM), (_EFF, _DEM)   # the simulator's bundles, its frames in its order
+# Per bundle, the one struct of its payloads as frames.payloads joins them (the generated layouts, one after the
+# other), and where its values sit in that struct's tuple and in those bytes:
+_BUNDLE_STRUCTS = {ids: struct.Struct("<" + "".join(mav.mavlink_map[i].unpacker.format[1:] for i in ids))
+                   for ids in (_WITH_STATE, _WITHOUT_STATE)}
+_SIZES = {i: mav.mavlink_map[i].unpacker.size for i in _BUNDLE_IDS}   # full payloads: 125, 81, 151 bytes
+_THETA, _G = 3, 6   # in the tuple: MPCA_EFFECTIVENESS's theta[3], effectiveness[24] (its surface_count at 30)
+_POS, _RATE = 34, 42                   # with state: MPCA_ACTUATOR_STATE's position[8], rate[8] (31..33: stamp)
+_DEM_BYTE = 206                        # with state: where MPCA_DEMAND's payload starts in the bytes
+_DEM_AT = {_WITH_STATE: 51, _WITHOUT_STATE: 31}   # MPCA_DEMAND's stamp, then y_des[3], preview[30], flags, n, mask
+_FLOAT_AT = {_WITH_STATE: (222, 28, 141, 173), _WITHOUT_STATE: (141, 28, None, None)}   # bytes: y_des, G, pos, rate
+_READERS: dict = {}
+
+
+def _bundle_reader(ids: tuple, m: int, n: int):
+    """(the padding's values, the demand's float32 bytes in :func:`_demand`'s order: y_des, G (3×8), preview (n
+    rows), [position, rate (m each)]) of a bundle's payloads, as two functions (``operator.itemgetter``: one C
+    call each); made once per (bundle, m, n)."""
+    key = (ids, m, n)
+    if key not in _READERS:
+        dem = _DEM_AT[ids]
+        y_at, g_at, pos_at, rate_at = _FLOAT_AT[ids]
+        padding = [_G + row * MAX_SURFACES + col for row in range(AXES) for col in range(m, MAX_SURFACES)]
+        padding += range(dem + 6 + AXES * n, dem + 6 + AXES * MAX_PREVIEW_STEPS)
+        spans = [(y_at, AXES), (g_at, AXES * MAX_SURFACES), (y_at + 4 * AXES, AXES * n)]
+        if pos_at is not None:
+            padding += [*range(_POS + m, _POS + MAX_SURFACES), *range(_RATE + m, _RATE + MAX_SURFACES)]
+            spans += [(pos_at, m), (rate_at, m)]
+        float_bytes = np.array([at + k for at, count in spans for k in range(4 * count)], dtype=np.intp)
+        _READERS[key] = (_getter(padding), lambda payload: np.frombuffer(payload, np.uint8)[float_bytes].view("<f4"))
+    return _READERS[key]
+
+
+def _getter(indices: list):
+    """The values at ``indices`` of a tuple, as a tuple, in one C call (``operator.itemgetter``, which returns a
+    bare value for one index)."""
+    if len(indices) >= 2:
+        return operator.itemgetter(*indices)
+    return (lambda v: (v[indices[0]],)) if indices else (lambda v: ())
+
+
+def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
+    """The bundle of ``data`` when it is one the simulator sends (EFFECTIVENESS, [ACTUATOR_STATE], DEMAND, in
+    this order, well-formed) and passes every check of :func:`_demand`; None otherwise, and :func:`_demand` or the
+    general path gives the verdict. It is that check's fast path: one ``struct`` unpack of the whole bundle, its
+    checks on that tuple, one numpy read of the floats into the same arrays :func:`_demand` makes (one float64
+    array, the parts views of it)."""
+    read = frames.payloads(data)
+    if read is None or read[0] not in _BUNDLE_STRUCTS:
+        return None
+    ids, payload = read
+    v = _BUNDLE_STRUCTS[ids].unpack(payload)
+    dem = _DEM_AT[ids]
+    stamp, flags, n, mask = v[:3], v[dem + 36], v[dem + 37], v[dem + 38]
+    with_state = ids is _WITH_STATE or ids == _WITH_STATE
+    if (v[30] != m or v[dem:dem + 3] != stamp or n > MAX_PREVIEW_STEPS or mask >> m or flags & ~_DEMAND_FLAGS_ALL
+            or bool(flags & _HAS_STATE) is not with_state or with_state and (v[50] != m or v[31:34] != stamp)):
+        return None
+    padding, float32 = _bundle_reader(ids, m, n)
+    # float32 values and integers < 2**64 sum to at most ~1e41 in float64: the sum is finite exactly when every
+    # float is; and the padding is all zeros (-0.0 included)
+    if not math.isfinite(sum(v)) or any(padding(v)):
+        return None
+    values = float32(payload).astype(np.float64)
+    cut = AXES + AXES * MAX_SURFACES
+    demand = Demand(y_des=values[:AXES], effectiveness=values[AXES:cut].reshape(AXES, MAX_SURFACES)[:, :m],
+                    preview=values[cut:cut + AXES * n].reshape(n, AXES) if n else None,
+                    actuator_state=values[cut + AXES * n:] if with_state else None, sequence=stamp[2])
+    return DemandPacket(stamp[1], stamp[2], stamp[0], bool(flags & _NEW_RUN), v[_THETA:_G], demand,
+                        bool(flags & _LOCKSTEP), mask)
 
 
 def _demand(bundle: dict, m: int) -> DemandPacket:
@@ -413,9 +525,12 @@ def decode_failure(message: MAVLinkMessage, m: int) -> tuple[int, Failure]:
 
 _STATUS_FLAGS_ALL = sum(int(flag) for flag in StatusFlags)
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class CommandsReport:
-    """The allocator's answer to one demand (MPCA_SURFACE_COMMANDS); arrays have m entries."""
+    """The allocator's answer to one demand (MPCA_SURFACE_COMMANDS); arrays have m entries.
+
+    Read-only by convention, not frozen: the simulator makes one per answer, and a frozen dataclass's ``__init__``
+    costs about 3 µs there, a plain one with slots 0.7 µs."""
 
     time_usec: int                 # echo of the demand's
     run_id: int                    # echo of the demand's
@@ -438,29 +553,55 @@ class CommandsReport:
 
 
 def encode_commands(report: CommandsReport) -> bytes:
-    """One MPCA_SURFACE_COMMANDS frame (sent by the allocator): after every answered demand, so it is written
-    straight into its payload (``_payload``) with only the checks the wire needs."""
-    command = np.asarray(report.command_rad, dtype=np.float64)
+    """One MPCA_SURFACE_COMMANDS frame (sent by the allocator) for ``report``: :func:`encode_commands_fields`."""
+    return encode_commands_fields(report.time_usec, report.run_id, report.sequence, report.command_rad,
+                                  report.unallocated, report.saturation, report.method, report.status_flags,
+                                  report.iterations, report.compute_time_us)
+
+
+def encode_commands_fields(time_usec: int, run_id: int, sequence: int, command_rad, unallocated, saturation,
+                           method, status_flags=0, iterations: int = 0, compute_time_us: int = 0) -> bytes:
+    """One MPCA_SURFACE_COMMANDS frame from the fields of a :class:`CommandsReport`, without one: the daemon
+    sends it after every answered demand (``PacketServer.commands_packet``), so it is written straight into its
+    payload with only the checks the wire needs (ValueError: shapes, integer ranges, Saturation bits, method)."""
+    command = np.asarray(command_rad, dtype=np.float64)
     m = command.size
     if command.ndim != 1 or not 1 <= m <= MAX_SURFACES:
         raise ValueError(f"command_rad must be (m,) with 1 <= m <= {MAX_SURFACES}, got {m} values")
-    saturation = report.saturation
     saturation = [int(s) for s in (saturation.tolist() if isinstance(saturation, np.ndarray) else saturation)]
-    if len(saturation) != m or not all(0 <= s <= 15 for s in saturation):
+    if len(saturation) != m or min(saturation) < 0 or max(saturation) > 15:
         raise ValueError(f"saturation must be (m,) = ({m},) of Saturation bits 0..15, got {saturation!r}")
-    unallocated = np.asarray(report.unallocated, dtype=np.float64)
+    unallocated = np.asarray(unallocated, dtype=np.float64)
     if unallocated.shape != (AXES,):
         raise ValueError(f"unallocated must have shape ({AXES},), got {unallocated.size} values")
-    seq = _check_uint("sequence", report.sequence, 32)
-    head = (_check_uint("time_usec", report.time_usec, 64), _check_uint("run_id", report.run_id, 32), seq)
-    method = int(Method(report.method))
-    tail = (_check_uint("compute_time_us", report.compute_time_us, 32),
-            _check_uint("status_flags", int(report.status_flags), 16),
-            _check_uint("iterations", report.iterations, 16), m, *saturation, *[0] * (MAX_SURFACES - m), method)
-    floats = _float32(command.tolist()) + [0.0] * (MAX_SURFACES - m) + _float32(unallocated.tolist())
-    return frames.frame(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS,
-                        _payload(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS, head, floats, tail), seq,
-                        ALLOCATOR_SYSID, ALLOCATOR_COMPID)
+    status_flags = int(status_flags)
+    if not (type(time_usec) is type(run_id) is type(sequence) is type(iterations) is type(compute_time_us) is int
+            and 0 <= time_usec < _U64 and 0 <= run_id < _U32 and 0 <= sequence < _U32 and 0 <= compute_time_us < _U32
+            and 0 <= status_flags <= 0xFFFF and 0 <= iterations <= 0xFFFF):   # else: which one, and why
+        sequence = _check_uint("sequence", sequence, 32)
+        time_usec, run_id = _check_uint("time_usec", time_usec, 64), _check_uint("run_id", run_id, 32)
+        Method(method)
+        compute_time_us = _check_uint("compute_time_us", compute_time_us, 32)
+        status_flags = _check_uint("status_flags", status_flags, 16)
+        iterations = _check_uint("iterations", iterations, 16)
+    try:
+        method = int(method) if method in _METHOD_VALUES else int(Method(method))   # Method(): its ValueError
+    except TypeError:   # unhashable
+        method = int(Method(method))
+    command, unallocated = command.tolist(), unallocated.tolist()
+    if not (-_F32_MAX <= min(command) and max(command) <= _F32_MAX and -_F32_MAX <= min(unallocated)
+            and max(unallocated) <= _F32_MAX):   # also when a NaN comes first: then min/max stop there
+        command, unallocated = _float32(command), _float32(unallocated)
+    pad = _ZEROS[:MAX_SURFACES - m]
+    payload = _COMMANDS.pack(time_usec, run_id, sequence, *command, *pad, *unallocated, compute_time_us, status_flags,
+                             iterations, m, *saturation, *_NO_BITS[:MAX_SURFACES - m], method)
+    return frames.frame(_SURFACE_COMMANDS, payload, sequence, ALLOCATOR_SYSID, ALLOCATOR_COMPID)
+
+
+_SURFACE_COMMANDS = mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS
+_COMMANDS = mav.mavlink_map[_SURFACE_COMMANDS].unpacker
+_NO_BITS = (0,) * MAX_SURFACES
+_METHOD_VALUES = frozenset(int(method) for method in Method)
 
 
 def _float32(values: list[float]) -> list[float]:
@@ -483,11 +624,36 @@ def decode_commands(message: MAVLinkMessage, m: int | None = None) -> CommandsRe
 
 def decode_commands_packet(data: bytes, m: int | None = None) -> CommandsReport:
     """:func:`decode_commands` of the first message of :func:`parse_packet` of ``data``, with the same verdicts,
-    reading a well-formed answer straight from its bytes (``frames.split``): the simulator's path for every answer."""
-    parts = frames.split(bytes(data))
-    if parts is None or parts[0][0] != mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS:
+    reading a well-formed answer straight from its bytes: the simulator's path for every answer. A valid one is
+    read at once (:func:`_valid_commands`), any other well-formed one through its record (``frames.split``),
+    anything else through pymavlink."""
+    data = bytes(data)
+    read = frames.payloads(data)
+    if read is None or read[0][0:1] != (_SURFACE_COMMANDS,):
         return decode_commands(parse_packet(data)[0], m)
-    return _commands(frames.record(mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS, parts[0][2]), m)
+    report = _valid_commands(read[1], m)
+    if report is None:
+        report = _commands(frames.record(_SURFACE_COMMANDS, read[1][:_COMMANDS.size]), m)
+    return report
+
+
+def _valid_commands(payload: bytes, m: int | None) -> CommandsReport | None:
+    """The answer in ``payload`` (MPCA_SURFACE_COMMANDS first, zero-padded) when it passes every check of
+    :func:`_commands`, else None (and :func:`_commands` gives the verdict): its fast path, on one ``struct``
+    unpack, with the enums looked up rather than constructed."""
+    v = _COMMANDS.unpack_from(payload)
+    count, flags, method = v[17], v[15], _METHODS.get(v[26])
+    if (not 1 <= count <= MAX_SURFACES or m is not None and (type(m) is not int or m != count) or method is None
+            or flags & ~_STATUS_FLAGS_ALL or any(v[3 + count:11]) or any(v[18 + count:26]) or max(v[18:26]) > 15
+            or not math.isfinite(sum(v[3:14]))):   # float32 values: their sum is finite exactly when each is
+        return None
+    floats = np.frombuffer(payload, "<f4", 11, 16).astype(np.float64)   # command[8], unallocated[3]
+    return CommandsReport(v[0], v[1], v[2], floats[:count], floats[MAX_SURFACES:], np.array(v[18:18 + count], np.uint8),
+                          method, _STATUS_FLAG_VALUES[flags], v[16], v[14])
+
+
+_METHODS = {int(method): method for method in Method}
+_STATUS_FLAG_VALUES = tuple(StatusFlags(value) for value in range(_STATUS_FLAGS_ALL + 1))   # by value, made once
 
 
 def _commands(rec: dict, m: int | None) -> CommandsReport:

@@ -131,12 +131,10 @@ class PacketServer:
 
     @staticmethod
     def commands_packet(outcome) -> bytes:
-        return wire.encode_commands(wire.CommandsReport(
-            time_usec=outcome.time_usec, run_id=outcome.run_id, sequence=outcome.sequence,
-            command_rad=outcome.command_rad, unallocated=outcome.unallocated, saturation=outcome.saturation,
-            method=int(outcome.method),
-            status_flags=int(outcome.flags), iterations=min(outcome.iterations, 0xFFFF),
-            compute_time_us=int(outcome.compute_time_s * 1e6)))
+        """The MPCA_SURFACE_COMMANDS frame of ``outcome``, encoded from its fields (no report object made)."""
+        return wire.encode_commands_fields(outcome.time_usec, outcome.run_id, outcome.sequence, outcome.command_rad,
+                                           outcome.unallocated, outcome.saturation, outcome.method, outcome.flags,
+                                           min(outcome.iterations, 0xFFFF), int(outcome.compute_time_s * 1e6))
 
     def status_timing(self) -> tuple:
         """The recent steps' compute and stage percentiles (µs) the status reports: its costly part, which the

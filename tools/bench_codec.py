@@ -15,10 +15,10 @@ its events (demands and failure reports), in this one process:
   (``PacketServer.commands_packet``), ``decode answer`` (``wire.decode_commands_packet``; for a revision without it,
   ``wire.decode_commands`` of ``wire.parse_packet``, as the wire link did then).
 
-``--baseline REV`` also loads ``schemas/wire.py`` and ``schemas/frames.py`` as they are at git revision REV (beside
-the current ones, sharing the contract and the generated codec) and times the wire step and the stages with them
-too, interleaved with the current codec's, so that both see the same machine; the rest (monitor, allocator) is
-the current code. Each timed call runs with the garbage collector off, as on the daemon's step path. The machine's
+``--baseline REV`` also loads ``schemas/wire.py``, ``schemas/frames.py`` and ``service/packets.py`` as they are at git
+revision REV (beside the current ones, sharing the contract and the generated codec) and times the wire step and
+the stages with them too, interleaved with the current codec's, so that both see the same machine; the rest
+(monitor, allocator, the wire link) is the current code. Each timed call runs with the garbage collector off, as on the daemon's step path. The machine's
 speed is printed next to the numbers: ``sum(range(1000))``, best of 5 (``python -m timeit`` measures the same).
 Prints p50/p99 in µs; ``--json FILE`` writes them.
 """
@@ -69,25 +69,50 @@ def load_codec(rev: str):
             (Path(folder) / file).write_bytes(source)
         package.__path__ = [folder]
         sys.modules[name] = package
-        return with_answer_decoder(importlib.import_module(f"{name}.wire"))
+        codec = with_answer_decoder(importlib.import_module(f"{name}.wire"))
+    codec.packets = load_packets(rev, codec)
+    return codec
+
+
+def load_packets(rev: str, codec):
+    """``service/packets.py`` as at git revision ``rev`` (the packet server, whose demand and answer handling
+    belong to the step's codec cost), on ``codec``; the monitor is the current one."""
+    module = types.ModuleType(f"mpca.service.packets_{codec.__name__.split('.')[0]}")
+    module.__package__ = "mpca.service"
+    source = subprocess.run(["git", "show", f"{rev}:service/packets.py"], cwd=ROOT, check=True,
+                            capture_output=True).stdout
+    exec(compile(source, f"{rev}:service/packets.py", "exec"), module.__dict__)
+    module.wire = codec
+    return module
 
 
 def with_answer_decoder(codec):
-    """``codec`` with ``decode_commands_packet``: a revision before it decodes as the wire link did then."""
+    """``codec`` with ``decode_commands_packet`` and ``encode_commands_fields``: a revision before them decodes as
+    the wire link did then, and encodes as the packet server did then (a ``CommandsReport``, then
+    ``encode_commands``)."""
     if not hasattr(codec, "decode_commands_packet"):
         codec.decode_commands_packet = lambda data, m=None: codec.decode_commands(codec.parse_packet(data)[0], m)
+    if not hasattr(codec, "encode_commands_fields"):
+        def encode_commands_fields(time_usec, run_id, sequence, command_rad, unallocated, saturation, method,
+                                   status_flags=0, iterations=0, compute_time_us=0):
+            return codec.encode_commands(codec.CommandsReport(
+                time_usec=time_usec, run_id=run_id, sequence=sequence, command_rad=command_rad,
+                unallocated=unallocated, saturation=saturation, method=int(method), status_flags=int(status_flags),
+                iterations=iterations, compute_time_us=compute_time_us))
+        codec.encode_commands_fields = encode_commands_fields
     return codec
 
 
 @contextmanager
 def codec_in_use(codec):
     """The wire link and the packet server on ``codec`` (a ``wire`` module) for the duration."""
-    saved = packets.wire, wire_link.wire
+    saved = packets.wire, wire_link.wire, wire_link.PacketServer
     packets.wire = wire_link.wire = codec
+    wire_link.PacketServer = getattr(codec, "packets", packets).PacketServer
     try:
         yield
     finally:
-        packets.wire, wire_link.wire = saved
+        packets.wire, wire_link.wire, wire_link.PacketServer = saved
 
 
 def timed(fn, *args):
