@@ -263,7 +263,11 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
         n, preview = rows.shape[0], rows.ravel().tolist()
     state = None if demand.actuator_state is None else _shaped(demand.actuator_state, (2 * m,), "actuator_state")
     flags = (_NEW_RUN if new_run else 0) | (_LOCKSTEP if lockstep else 0) | (_HAS_STATE if state is not None else 0)
-    floats = [theta, *g.tolist(), y_des, preview] + ([] if state is None else [state[:m].tolist(), state[m:].tolist()])
+    if state is None:
+        floats = [theta, *g.tolist(), y_des, preview]
+    else:
+        state = state.tolist()
+        floats = [theta, *g.tolist(), y_des, preview, state[:m], state[m:]]
     head = (time_usec, run_id, seq, flags, n, failure_mask, m)
     try:
         return _bundle_frames(head, *floats)
@@ -349,14 +353,22 @@ def decode_demand(messages: Sequence[MAVLinkMessage], m: int) -> DemandPacket:
 
 
 def is_demand_bundle(data: bytes) -> bool:
-    """Whether ``data`` is well-formed frames of the demand bundle's messages only (each at most once)."""
-    parts = frames.split(bytes(data))
-    return parts is not None and _bundle_ids_ok(parts)
+    """Whether ``data`` is well-formed frames of the demand bundle's messages only (each at most once).
+
+    The UDP endpoint asks this of each datagram and then decodes it (:func:`decode_demand_packet`): what this
+    read is kept (the last packet only, by identity), so that the decode does not read the frames again."""
+    global _last_read
+    data = bytes(data)
+    read = frames.payloads(data)
+    _last_read = (data, read)   # one assignment: a decode on another thread sees this pair or the one before
+    return read is not None and _bundle_ids_ok(read[0])
 
 
-def _bundle_ids_ok(parts) -> bool:
-    ids = {part[0] for part in parts}
-    return len(ids) == len(parts) and ids <= _BUNDLE_ID_SET
+_last_read: tuple = (None, None)   # (packet, frames.payloads of it) of the last is_demand_bundle
+
+
+def _bundle_ids_ok(ids) -> bool:
+    return len(set(ids)) == len(ids) and _BUNDLE_ID_SET.issuperset(ids)
 
 
 def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
@@ -369,7 +381,7 @@ def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
     if packet is not None:
         return packet
     parts = frames.split(data)
-    if parts is None or not _bundle_ids_ok(parts):
+    if not parts or not _bundle_ids_ok([part[0] for part in parts]):   # no frames at all: "empty packet"
         return decode_demand(parse_packet(data), m)
     return _demand({msg_id: frames.record(msg_id, payload) for msg_id, _, payload in parts}, m)
 
@@ -390,9 +402,9 @@ _READERS: dict = {}
 
 
 def _bundle_reader(ids: tuple, m: int, n: int):
-    """(the padding's values, the demand's float32 bytes in :func:`_demand`'s order: y_des, G (3×8), preview (n
-    rows), [position, rate (m each)]) of a bundle's payloads, as two functions (``operator.itemgetter``: one C
-    call each); made once per (bundle, m, n)."""
+    """(the padding's values from a bundle's tuple, the demand's float32 bytes from its payloads in
+    :func:`_demand`'s order: y_des, G (3×8), preview (n rows), [position, rate (m each)]), as two functions
+    (``operator.itemgetter``: one C call each); made once per (bundle, m, n)."""
     key = (ids, m, n)
     if key not in _READERS:
         dem = _DEM_AT[ids]
@@ -403,8 +415,7 @@ def _bundle_reader(ids: tuple, m: int, n: int):
         if pos_at is not None:
             padding += [*range(_POS + m, _POS + MAX_SURFACES), *range(_RATE + m, _RATE + MAX_SURFACES)]
             spans += [(pos_at, m), (rate_at, m)]
-        float_bytes = np.array([at + k for at, count in spans for k in range(4 * count)], dtype=np.intp)
-        _READERS[key] = (_getter(padding), lambda payload: np.frombuffer(payload, np.uint8)[float_bytes].view("<f4"))
+        _READERS[key] = (_getter(padding), _getter([slice(at, at + 4 * count) for at, count in spans]))
     return _READERS[key]
 
 
@@ -422,7 +433,9 @@ def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
     general path gives the verdict. It is that check's fast path: one ``struct`` unpack of the whole bundle, its
     checks on that tuple, one numpy read of the floats into the same arrays :func:`_demand` makes (one float64
     array, the parts views of it)."""
-    read = frames.payloads(data)
+    packet, read = _last_read
+    if packet is not data:
+        read = frames.payloads(data)
     if read is None or read[0] not in _BUNDLE_STRUCTS:
         return None
     ids, payload = read
@@ -438,7 +451,7 @@ def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
     # float is; and the padding is all zeros (-0.0 included)
     if not math.isfinite(sum(v)) or any(padding(v)):
         return None
-    values = float32(payload).astype(np.float64)
+    values = np.frombuffer(b"".join(float32(payload)), "<f4").astype(np.float64)
     cut = AXES + AXES * MAX_SURFACES
     demand = Demand(y_des=values[:AXES], effectiveness=values[AXES:cut].reshape(AXES, MAX_SURFACES)[:, :m],
                     preview=values[cut:cut + AXES * n].reshape(n, AXES) if n else None,
@@ -549,7 +562,8 @@ class CommandsReport:
                                 unallocated=np.asarray(self.unallocated, dtype=float),
                                 saturation=np.asarray(self.saturation[:m], dtype=np.uint8),
                                 status=SolveStatus.SOLVED, iterations=self.iterations,
-                                method=Method(self.method).label, compute_time_s=self.compute_time_us * 1e-6)
+                                method=_LABELS.get(self.method) or Method(self.method).label,
+                                compute_time_s=self.compute_time_us * 1e-6)
 
 
 def encode_commands(report: CommandsReport) -> bytes:
@@ -653,6 +667,7 @@ def _valid_commands(payload: bytes, m: int | None) -> CommandsReport | None:
 
 
 _METHODS = {int(method): method for method in Method}
+_LABELS = {method: method.label for method in Method}   # by Method or its int
 _STATUS_FLAG_VALUES = tuple(StatusFlags(value) for value in range(_STATUS_FLAGS_ALL + 1))   # by value, made once
 
 

@@ -250,7 +250,7 @@ class MavlinkEndpoint:
 
     def _dispatch(self, data: bytes, peer, arrival_s: float) -> None:
         server = self.daemon.server
-        if wire.is_demand_bundle(data):   # the common case, read once, straight from the bytes
+        if wire.is_demand_bundle(data):   # the common case, read once (the decode reuses this read)
             self._heard(peer)
             self.daemon.serve_demand(data, arrival_s, self._reply_to(peer))
             return

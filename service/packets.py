@@ -19,6 +19,7 @@ from mpca.schemas.contract import RejectCause, StatusFlags
 from .monitor import RecentSamples, StepMonitor
 
 log = logging.getLogger("mpca.allocator")
+_FAILURE_UNCONFIRMED, _DEADLINE_MISS = int(StatusFlags.FAILURE_UNCONFIRMED), int(StatusFlags.DEADLINE_MISS)
 
 
 class RateLimitedLog:
@@ -90,8 +91,8 @@ class PacketServer:
             self.monitor.reject(cause, is_demand=True)
             self.log.warning(f"demand:{cause.name}", f"demand rejected ({cause.name}): {err}")
             return None
-        self.last_packet, self.decoded_s = packet, time.perf_counter()
-        started = time.perf_counter()
+        self.last_packet = packet
+        self.decoded_s = started = time.perf_counter()
         outcome = self.monitor.step(packet.demand, packet.run_id, packet.sequence, arrival_s,
                                     lockstep=packet.lockstep, new_run=packet.new_run, time_usec=packet.time_usec,
                                     failure_mask=packet.failure_mask, checked=True)
@@ -103,11 +104,12 @@ class PacketServer:
             return None
         if packet.demand.actuator_state is not None:   # measured by the run that owns the vehicle id
             self.last_position = packet.demand.actuator_state[:self.m].copy()
-        if outcome.flags & StatusFlags.FAILURE_UNCONFIRMED:
+        flags = int(outcome.flags)   # plain int bit tests: an IntFlag's & makes a flag object (~1 µs each)
+        if flags & _FAILURE_UNCONFIRMED:
             self.log.warning("step:FAILURE_UNCONFIRMED", f"run {packet.run_id} reports failures "
                              f"0x{packet.failure_mask:02x}, in force 0x{self.monitor.failure_mask:02x}: "
                              "answered FAILURE_UNCONFIRMED until the client re-sends them")
-        elif outcome.flags & StatusFlags.DEADLINE_MISS:
+        elif flags & _DEADLINE_MISS:
             self.log.warning("step:DEADLINE_MISS", f"deadline miss at sequence {outcome.sequence}: "
                              f"{outcome.compute_time_s * 1e3:.1f} ms ({(started - arrival_s) * 1e3:.1f} ms queued), "
                              f"answered by {outcome.method.name}")

@@ -259,3 +259,126 @@ def test_the_fast_demand_decoder_names_what_the_general_one_names():
         causes.add(fast[1] if fast[0] == "rejected" else "ok")
     assert {"ok", wire.RejectCause.BAD_DIMENSION, wire.RejectCause.NOT_FINITE, wire.RejectCause.UNKNOWN_SURFACE,
             wire.RejectCause.OTHER, wire.RejectCause.INCOMPLETE} <= causes
+
+
+# ------------------------------------------------------------------ the one-struct readers of the step path
+
+def layout(value):
+    """``plain`` with each array's strides and its base's shape too: the fast reader makes the same arrays."""
+    if dataclasses.is_dataclass(value):
+        return tuple((f.name, layout(getattr(value, f.name))) for f in dataclasses.fields(value))
+    if isinstance(value, np.ndarray):
+        return (value.dtype.str, value.shape, value.strides, None if value.base is None else value.base.shape,
+                value.flags.writeable, value.tolist())
+    return value
+
+
+def general_demand(packet: bytes, m: int):
+    """The reference verdict on a demand packet: pymavlink's path (parse_packet, then decode_demand)."""
+    return verdict(lambda data: wire.decode_demand(wire.parse_packet(data), m), packet)
+
+
+def test_random_bundles_read_at_once_give_the_general_paths_verdicts():
+    """Bundles of any shape with NaN, ±inf, values beyond float32 (sent as inf), subnormals and -0.0 in random
+    places: a bundle the general path accepts is read by the fast reader into the same arrays (values, dtype,
+    layout); one it rejects is not, and decode_demand_packet names the general path's cause and message."""
+    taken = rejected = 0
+    for _ in range(400):
+        m, n, state = int(RNG.integers(1, 9)), int(RNG.integers(0, 11)), bool(RNG.integers(2))
+        clean = RNG.random() < 0.5
+        values = (lambda shape: RNG.normal(0, 10, shape)) if clean else odd
+        d = Demand(y_des=values(3), effectiveness=values((3, m)), preview=values((n, 3)) if n else None,
+                   actuator_state=values(2 * m) if state else None)
+        packet = wire.encode_demand(d, run_id=int(RNG.integers(0, 2**32)), sequence=int(RNG.integers(0, 2**32)),
+                                    time_usec=int(RNG.integers(0, 2**63)), theta=values(3),
+                                    new_run=bool(RNG.integers(2)), lockstep=bool(RNG.integers(2)),
+                                    failure_mask=int(RNG.integers(0, 1 << m)))
+        for vehicle_m in (m, m % 8 + 1):
+            expected = general_demand(packet, vehicle_m)
+            fast = wire._valid_bundle(packet, vehicle_m)
+            assert (fast is not None) == (expected[0] == "ok")
+            assert verdict(wire.decode_demand_packet, packet, vehicle_m) == expected
+            if fast is not None:
+                taken += 1
+                assert layout(fast) == layout(wire.decode_demand(pymavlink_parse(packet), vehicle_m))
+            else:
+                rejected += 1
+    assert taken > 100 and rejected > 100, (taken, rejected)
+
+
+def test_cut_and_corrupted_bundles_get_the_general_paths_verdicts():
+    good = [wire.encode_demand(random_demand(state, rows), run_id=5, time_usec=80_000, lockstep=True,
+                               failure_mask=int(RNG.integers(0, 1 << M)))
+            for state, rows in ((True, 10), (False, 4), (True, 0), (False, 0))]
+    for packet in good:
+        assert wire._valid_bundle(packet, M) is not None
+        cases = [packet[:cut] for cut in range(0, len(packet), 7)] + [packet + b"\x00", packet + packet]
+        cases += [corrupted(packet, int(RNG.integers(len(packet)))) for _ in range(40)]
+        frames_ = list(frames.spans(packet))
+        cases += [b"".join(reversed(frames_)), frames_[0] + frames_[-1] if len(frames_) == 3 else frames_[0]]
+        for data in cases:
+            assert verdict(wire.decode_demand_packet, data, M) == general_demand(data, M), data
+
+
+def test_minus_zero_padding_reads_as_zero_on_both_paths():
+    eff, act, dem = pymavlink_parse(wire.encode_demand(random_demand(), run_id=3, time_usec=60_000))
+    fields_ = [{name: getattr(msg, name) for name in msg.fieldnames} for msg in (eff, act, dem)]
+    fields_[0]["effectiveness"] = [(-0.0 if i % 8 >= M else v) for i, v in enumerate(fields_[0]["effectiveness"])]
+    fields_[1]["rate"] = fields_[1]["rate"][:M] + [-0.0] * (8 - M)
+    packet = b"".join(pymavlink_pack(cls(**values), 0, 1, 25) for cls, values in zip(
+        (mav.MAVLink_mpca_effectiveness_message, mav.MAVLink_mpca_actuator_state_message,
+         mav.MAVLink_mpca_demand_message), fields_))
+    assert wire._valid_bundle(packet, M) is not None
+    assert verdict(wire.decode_demand_packet, packet, M) == general_demand(packet, M)
+
+
+def test_random_answers_read_at_once_give_the_general_paths_verdicts():
+    """Answers with odd values (NaN, ±inf, beyond float32, subnormals, -0.0): the packet server's encoding from
+    the outcome's fields is pymavlink's bytes, and the fast reader takes exactly the answers the general path
+    accepts, with the same report."""
+    from mpca.service.monitor import StepOutcome
+    from mpca.service.packets import PacketServer
+    taken = 0
+    for _ in range(300):
+        report = random_report(int(RNG.integers(1, 9)))
+        if RNG.random() < 0.5:
+            report = dataclasses.replace(report, command_rad=RNG.normal(0, 0.1, len(report.command_rad)),
+                                         unallocated=RNG.normal(0, 0.1, 3))
+        outcome = StepOutcome(report.run_id, report.sequence, report.time_usec, report.command_rad, report.unallocated,
+                              report.saturation, report.method, report.status_flags, report.iterations,
+                              report.compute_time_us * 1e-6)
+        packet = PacketServer.commands_packet(outcome)
+        if int(outcome.compute_time_s * 1e6) == report.compute_time_us:
+            assert packet == reference_commands(report)
+        for m in (None, len(report.command_rad), len(report.command_rad) % 8 + 1):
+            expected = verdict(lambda data, m: wire.decode_commands(pymavlink_parse(data)[0], m), packet, m)
+            fast = wire._valid_commands(frames.payloads(packet)[1], m)
+            assert (fast is not None) == (expected[0] == "ok")
+            assert verdict(wire.decode_commands_packet, packet, m) == expected
+            taken += fast is not None
+    assert taken > 100
+
+
+def test_the_answer_encoder_checks_what_it_did():
+    good = dict(time_usec=1, run_id=2, sequence=3, command_rad=np.zeros(M), unallocated=np.zeros(3),
+                saturation=np.zeros(M, np.uint8), method=Method.MPCA)
+    for change, match in (({"method": 9}, "Method"), ({"method": [1]}, "Method"), ({"sequence": 2**32}, "sequence"),
+                          ({"run_id": -1}, "run_id"), ({"time_usec": True}, "time_usec"),
+                          ({"iterations": 2**16}, "iterations"), ({"status_flags": 2**16}, "status_flags"),
+                          ({"saturation": [0, 0, 0, 0, 0, 16]}, "saturation"), ({"unallocated": np.zeros(2)}, "unallocated"),
+                          ({"command_rad": np.zeros(9)}, "command_rad")):
+        with pytest.raises(ValueError, match=match):
+            wire.encode_commands(wire.CommandsReport(**(good | change)))
+    assert wire.encode_commands(wire.CommandsReport(**(good | {"time_usec": np.uint64(1)}))) == \
+        wire.encode_commands(wire.CommandsReport(**good))
+
+
+def test_the_endpoints_bundle_check_and_decode_read_the_frames_once(monkeypatch):
+    one, other = (wire.encode_demand(random_demand(), run_id=run, time_usec=0) for run in (1, 2))
+    reads = []
+    payloads = frames.payloads
+    monkeypatch.setattr(frames, "payloads", lambda data: reads.append(data) or payloads(data))
+    assert wire.is_demand_bundle(one)
+    assert wire.decode_demand_packet(one, M).run_id == 1 and reads == [one]
+    assert wire.decode_demand_packet(other, M).run_id == 2 and reads == [one, other]   # not the kept read
+    assert not wire.is_demand_bundle(one[:-1]) and wire.decode_demand_packet(other, M).run_id == 2
