@@ -19,8 +19,13 @@ Decisions:
 * Check order, first failure wins: frame level (BAD_CRC, UNKNOWN_ID, INCOMPLETE, OTHER), bundle structure
   (INCOMPLETE, OTHER), counts (BAD_DIMENSION), values (NOT_FINITE), padding (BAD_DIMENSION), ranges and enum
   values (OTHER). Sequence order (SEQUENCE_BACKWARDS) needs state and is the daemon's check.
-* Parsing uses a fresh robust-parsing pymavlink parser per packet (safe from any thread); pymavlink's
-  ``MAV_IGNORE_CRC`` switch is forced off. Signed frames are accepted without checking the signature.
+* The step path (:func:`decode_demand_packet`, :func:`decode_commands_packet`) first reads a well-formed bundle
+  or answer whole, with one ``struct`` per layout (``_valid_bundle``, ``_valid_commands``), and takes it only if
+  it passes every check; anything else goes on to the checks above, in that order, which give the verdict. So a
+  verdict never depends on which path read the packet (``tests/test_frames.py`` checks both against pymavlink).
+* Parsing the dialect's own well-formed frames skips pymavlink (``frames``); anything else uses a fresh
+  robust-parsing pymavlink parser per packet (safe from any thread); pymavlink's ``MAV_IGNORE_CRC`` switch is
+  forced off. Signed frames are accepted without checking the signature.
 * A demand without preview (n = 0) decodes with ``preview=None``; without actuator state, ``actuator_state=None``.
 * Encoders check shapes and integer ranges (ValueError) but not finiteness: a NaN is sent as NaN and the
   receiver rejects it. Values beyond float32 range become ±inf.
@@ -178,17 +183,6 @@ def _f32(values, shape: tuple[int, ...], name: str) -> np.ndarray:
         return _shaped(values, shape, name).astype(np.float32)
 
 
-def _payload(msg_id: int, head: tuple, floats: list, tail: tuple) -> bytes:
-    """The full-size payload of a step-path message from its values in wire order: the integers before its float
-    fields, the floats (Python floats), the integers after. ``struct`` rounds to float32 as numpy's cast does; a
-    value it cannot pack (beyond float32's range) is sent as that cast makes it (±inf)."""
-    pack = mav.mavlink_map[msg_id].unpacker.pack
-    try:
-        return pack(*head, *floats, *tail)
-    except OverflowError:
-        return pack(*head, *_f32(floats, (len(floats),), "floats").tolist(), *tail)
-
-
 def _expect(message: MAVLinkMessage, msg_id: int) -> None:
     if message.get_msgId() != msg_id:
         raise WireError(RejectCause.OTHER, f"expected {mav.mavlink_map[msg_id].msgname}, got {message.get_type()}")
@@ -294,7 +288,7 @@ def _bundle_frames(head: tuple, theta, g0, g1, g2, y_des, preview, position=None
             + frames.frame(_DEM, payload[-_SIZES[_DEM]:], seq, SIM_SYSID, SIM_COMPID))
 
 
-_ZEROS = (0.0,) * (AXES * MAX_PREVIEW_STEPS)
+_ZEROS = [0.0] * (AXES * MAX_PREVIEW_STEPS)
 
 
 _DEMAND_FLAGS_ALL = sum(int(flag) for flag in DemandFlags)
@@ -396,7 +390,7 @@ _SIZES = {i: mav.mavlink_map[i].unpacker.size for i in _BUNDLE_IDS}   # full pay
 _THETA, _G = 3, 6   # in the tuple: MPCA_EFFECTIVENESS's theta[3], effectiveness[24] (its surface_count at 30)
 _POS, _RATE = 34, 42                   # with state: MPCA_ACTUATOR_STATE's position[8], rate[8] (31..33: stamp)
 _DEM_BYTE = 206                        # with state: where MPCA_DEMAND's payload starts in the bytes
-_DEM_AT = {_WITH_STATE: 51, _WITHOUT_STATE: 31}   # MPCA_DEMAND's stamp, then y_des[3], preview[30], flags, n, mask
+_DEM_AT = (31, 51)   # without, with state: MPCA_DEMAND's stamp, then y_des[3], preview[30], flags, n, mask
 _FLOAT_AT = {_WITH_STATE: (222, 28, 141, 173), _WITHOUT_STATE: (141, 28, None, None)}   # bytes: y_des, G, pos, rate
 _READERS: dict = {}
 
@@ -407,7 +401,7 @@ def _bundle_reader(ids: tuple, m: int, n: int):
     (``operator.itemgetter``: one C call each); made once per (bundle, m, n)."""
     key = (ids, m, n)
     if key not in _READERS:
-        dem = _DEM_AT[ids]
+        dem = _DEM_AT[ids == _WITH_STATE]
         y_at, g_at, pos_at, rate_at = _FLOAT_AT[ids]
         padding = [_G + row * MAX_SURFACES + col for row in range(AXES) for col in range(m, MAX_SURFACES)]
         padding += range(dem + 6 + AXES * n, dem + 6 + AXES * MAX_PREVIEW_STEPS)
@@ -440,9 +434,9 @@ def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
         return None
     ids, payload = read
     v = _BUNDLE_STRUCTS[ids].unpack(payload)
-    dem = _DEM_AT[ids]
+    with_state = ids == _WITH_STATE
+    dem = _DEM_AT[with_state]
     stamp, flags, n, mask = v[:3], v[dem + 36], v[dem + 37], v[dem + 38]
-    with_state = ids is _WITH_STATE or ids == _WITH_STATE
     if (v[30] != m or v[dem:dem + 3] != stamp or n > MAX_PREVIEW_STEPS or mask >> m or flags & ~_DEMAND_FLAGS_ALL
             or bool(flags & _HAS_STATE) is not with_state or with_state and (v[50] != m or v[31:34] != stamp)):
         return None
@@ -582,7 +576,7 @@ def encode_commands_fields(time_usec: int, run_id: int, sequence: int, command_r
     m = command.size
     if command.ndim != 1 or not 1 <= m <= MAX_SURFACES:
         raise ValueError(f"command_rad must be (m,) with 1 <= m <= {MAX_SURFACES}, got {m} values")
-    saturation = [int(s) for s in (saturation.tolist() if isinstance(saturation, np.ndarray) else saturation)]
+    saturation = list(map(int, saturation.tolist() if isinstance(saturation, np.ndarray) else saturation))
     if len(saturation) != m or min(saturation) < 0 or max(saturation) > 15:
         raise ValueError(f"saturation must be (m,) = ({m},) of Saturation bits 0..15, got {saturation!r}")
     unallocated = np.asarray(unallocated, dtype=np.float64)
@@ -602,13 +596,11 @@ def encode_commands_fields(time_usec: int, run_id: int, sequence: int, command_r
         method = int(method) if method in _METHOD_VALUES else int(Method(method))   # Method(): its ValueError
     except TypeError:   # unhashable
         method = int(Method(method))
-    command, unallocated = command.tolist(), unallocated.tolist()
-    if not (-_F32_MAX <= min(command) and max(command) <= _F32_MAX and -_F32_MAX <= min(unallocated)
-            and max(unallocated) <= _F32_MAX):   # also when a NaN comes first: then min/max stop there
-        command, unallocated = _float32(command), _float32(unallocated)
-    pad = _ZEROS[:MAX_SURFACES - m]
-    payload = _COMMANDS.pack(time_usec, run_id, sequence, *command, *pad, *unallocated, compute_time_us, status_flags,
-                             iterations, m, *saturation, *_NO_BITS[:MAX_SURFACES - m], method)
+    floats = command.tolist() + _ZEROS[:MAX_SURFACES - m] + unallocated.tolist()
+    if not (-_F32_MAX <= min(floats) and max(floats) <= _F32_MAX):   # also when a NaN comes first: min/max keep it
+        floats = _float32(floats)
+    payload = _COMMANDS.pack(time_usec, run_id, sequence, *floats, compute_time_us, status_flags, iterations, m,
+                             *saturation, *_NO_BITS[:MAX_SURFACES - m], method)
     return frames.frame(_SURFACE_COMMANDS, payload, sequence, ALLOCATOR_SYSID, ALLOCATOR_COMPID)
 
 
