@@ -100,37 +100,6 @@ class _Attributes:
         return getattr(self.message, name)
 
 
-class Packer:
-    """Packets of unsigned frames of ``ids`` (from ``sysid``, ``compid``), made with one ``struct`` for the
-    whole packet, headers included: :attr:`struct` packs, per frame, its header's constant bytes (:attr:`heads`:
-    magic, length, flags as ``4s``; sysid, compid, id as ``5s``) around its header seq (``B``), then its
-    payload's values (the generated layout), then its CRC_EXTRA where the CRC goes (``Bx``); :meth:`seal` writes
-    each CRC in, over the frame and that byte, and trims trailing zeros off a payload as pymavlink's ``pack``
-    does. Byte for byte :func:`frame` of each payload, with a fraction of its operations (the step path's
-    encoders: one call where three frames took thirty)."""
-
-    def __init__(self, ids, sysid: int, compid: int) -> None:
-        self.ids, fmt, heads, self._frames, at = tuple(ids), "<", [], [], 0
-        for msg_id in self.ids:
-            crc_extra, full = _FAST[msg_id]
-            fmt += "4sB5s" + mav.mavlink_map[msg_id].unpacker.format[1:] + "Bx"
-            heads.append((bytes((mav.PROTOCOL_MARKER_V2, full, 0, 0)), bytes((sysid, compid)) + _ID_BYTES[msg_id][0],
-                          crc_extra[0]))
-            self._frames.append((at, at + _HEADER_LEN + full, msg_id))   # start, end of payload (the CRC there)
-            at += _HEADER_LEN + full + _CRC_LEN
-        self.struct, self.heads = struct.Struct(fmt), tuple(heads)
-
-    def seal(self, raw: bytes) -> bytes:
-        """The packet from ``raw`` (:attr:`struct`'s bytes): each frame's CRC written in, each payload trimmed."""
-        parts = []
-        for start, end, msg_id in self._frames:
-            if raw[end - 1]:   # the payload ends in a non-zero byte: nothing to trim, its CRC_EXTRA is in place
-                parts += (raw[start:end], _CRC.pack(mcrf4xx(raw[start + 1:end + 1], 0xFFFF)))
-            else:   # as frame() makes it (seq, sysid, compid from the header)
-                parts.append(frame(msg_id, raw[start + _HEADER_LEN:end], raw[start + 4], raw[start + 5], raw[start + 6]))
-        return b"".join(parts)
-
-
 def split(data: bytes) -> list[tuple[int, tuple, bytes]] | None:
     """(message id, header (incompat, compat, len, seq, sysid, compid), payload zero-padded to its full size) per
     frame, or None when the fast path does not apply (see the module docstring)."""

@@ -269,22 +269,22 @@ def encode_demand(demand: Demand, *, run_id: int, sequence: int | None = None, t
 
 
 def _bundle_frames(head: tuple, theta, g0, g1, g2, y_des, preview, position=None, rate=None) -> bytes:
-    """The bundle's frames from its integers and its floats (lists, G by rows of m), packed at once
-    (``frames.Packer``: the headers, the payloads with their padding as zeros, the CRC_EXTRA bytes). OverflowError
-    for a float beyond float32's range, which ``struct`` does not pack."""
+    """The bundle's frames from its integers and its floats (lists, G by rows of m): all three payloads packed
+    with one struct (the generated layouts one after the other, padding as zeros), then framed. OverflowError for
+    a float beyond float32's range, which ``struct`` does not pack."""
     t_us, run, seq, flags, n, mask, m = head
-    pad, tail, s8 = _ZEROS[:MAX_SURFACES - m], _ZEROS[:AXES * (MAX_PREVIEW_STEPS - n)], seq & 0xFF
-    packer = _BUNDLE_PACKERS[position is not None]
+    pad, tail = _ZEROS[:MAX_SURFACES - m], _ZEROS[:AXES * (MAX_PREVIEW_STEPS - n)]
     if position is None:
-        (e4, e5, ex), (d4, d5, dx) = packer.heads
-        raw = packer.struct.pack(e4, s8, e5, t_us, run, seq, *theta, *g0, *pad, *g1, *pad, *g2, *pad, m, ex,
-                                 d4, s8, d5, t_us, run, seq, *y_des, *preview, *tail, flags, n, mask, dx)
+        payload = _BUNDLE_STRUCTS[_WITHOUT_STATE].pack(t_us, run, seq, *theta, *g0, *pad, *g1, *pad, *g2, *pad, m,
+                                                       t_us, run, seq, *y_des, *preview, *tail, flags, n, mask)
+        state = b""
     else:
-        (e4, e5, ex), (a4, a5, ax), (d4, d5, dx) = packer.heads
-        raw = packer.struct.pack(e4, s8, e5, t_us, run, seq, *theta, *g0, *pad, *g1, *pad, *g2, *pad, m, ex,
-                                 a4, s8, a5, t_us, run, seq, *position, *pad, *rate, *pad, m, ax,
-                                 d4, s8, d5, t_us, run, seq, *y_des, *preview, *tail, flags, n, mask, dx)
-    return packer.seal(raw)
+        payload = _BUNDLE_STRUCTS[_WITH_STATE].pack(t_us, run, seq, *theta, *g0, *pad, *g1, *pad, *g2, *pad, m,
+                                                    t_us, run, seq, *position, *pad, *rate, *pad, m,
+                                                    t_us, run, seq, *y_des, *preview, *tail, flags, n, mask)
+        state = frames.frame(_ACT, payload[_SIZES[_EFF]:_DEM_BYTE], seq, SIM_SYSID, SIM_COMPID)
+    return (frames.frame(_EFF, payload[:_SIZES[_EFF]], seq, SIM_SYSID, SIM_COMPID) + state
+            + frames.frame(_DEM, payload[-_SIZES[_DEM]:], seq, SIM_SYSID, SIM_COMPID))
 
 
 _ZEROS = [0.0] * (AXES * MAX_PREVIEW_STEPS)
@@ -387,7 +387,6 @@ _BUNDLE_STRUCTS = {ids: struct.Struct("<" + "".join(mav.mavlink_map[i].unpacker.
                    for ids in (_WITH_STATE, _WITHOUT_STATE)}
 _SIZES = {i: mav.mavlink_map[i].unpacker.size for i in _BUNDLE_IDS}   # full payloads: 125, 81, 151 bytes
 _BUNDLE_LAYOUTS = (frames.Layout(_WITHOUT_STATE), frames.Layout(_WITH_STATE))   # by: has the second frame its id?
-_BUNDLE_PACKERS = tuple(frames.Packer(ids, SIM_SYSID, SIM_COMPID) for ids in (_WITHOUT_STATE, _WITH_STATE))
 _ACT_ID_AT, _ACT_ID = slice(_SIZES[_EFF] + 19, _SIZES[_EFF] + 22), _ACT.to_bytes(3, "little")
 _THETA, _G = 3, 6   # in the tuple: MPCA_EFFECTIVENESS's theta[3], effectiveness[24] (its surface_count at 30)
 _POS, _RATE = 34, 42                   # with state: MPCA_ACTUATOR_STATE's position[8], rate[8] (31..33: stamp)
@@ -600,16 +599,14 @@ def encode_commands_fields(time_usec: int, run_id: int, sequence: int, command_r
     floats = command.tolist() + _ZEROS[:MAX_SURFACES - m] + unallocated.tolist()
     if not (-_F32_MAX <= min(floats) and max(floats) <= _F32_MAX):   # also when a NaN comes first: min/max keep it
         floats = _float32(floats)
-    ((c4, c5, cx),) = _ANSWER_PACKER.heads
-    return _ANSWER_PACKER.seal(_ANSWER_PACKER.struct.pack(
-        c4, sequence & 0xFF, c5, time_usec, run_id, sequence, *floats, compute_time_us, status_flags, iterations, m,
-        *saturation, *_NO_BITS[:MAX_SURFACES - m], method, cx))
+    payload = _COMMANDS.pack(time_usec, run_id, sequence, *floats, compute_time_us, status_flags, iterations, m,
+                             *saturation, *_NO_BITS[:MAX_SURFACES - m], method)
+    return frames.frame(_SURFACE_COMMANDS, payload, sequence, ALLOCATOR_SYSID, ALLOCATOR_COMPID)
 
 
 _SURFACE_COMMANDS = mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS
 _COMMANDS = mav.mavlink_map[_SURFACE_COMMANDS].unpacker
 _ANSWER = frames.Layout((_SURFACE_COMMANDS,))
-_ANSWER_PACKER = frames.Packer((_SURFACE_COMMANDS,), ALLOCATOR_SYSID, ALLOCATOR_COMPID)
 _NO_BITS = (0,) * MAX_SURFACES
 _METHOD_VALUES = frozenset(int(method) for method in Method)
 

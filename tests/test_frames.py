@@ -406,20 +406,3 @@ def test_a_fixed_layout_reads_what_payloads_reads_or_steps_aside():
             if data is packet:
                 assert any(layout.payload(data) is not None for layout in layouts)
     assert taken >= len(bundles + answers)
-
-
-def test_a_packer_makes_frames_bytes_trimmed_or_not():
-    """frames.Packer: each frame as frames.frame makes it from its payload, a payload ending in zeros trimmed
-    (here MPCA_FAILURE, whose last byte, kind, may be 0) wherever the frame is in the packet."""
-    failure = mav.MAVLINK_MSG_ID_MPCA_FAILURE
-    packer = frames.Packer((failure, failure), 7, 9)
-    unpacker = mav.mavlink_map[failure].unpacker
-    for _ in range(50):
-        values = [(int(RNG.integers(0, 2**64, dtype=np.uint64)), int(RNG.integers(0, 2**32)), float(RNG.normal()),
-                   float(RNG.random()) * int(RNG.integers(2)), int(RNG.integers(0, 8)), int(RNG.integers(0, 2)))
-                  for _ in range(2)]
-        seq = int(RNG.integers(0, 256))
-        (h4, h5, hx), (k4, k5, kx) = packer.heads
-        packet = packer.seal(packer.struct.pack(h4, seq, h5, *values[0], hx, k4, seq, k5, *values[1], kx))
-        assert packet == b"".join(frames.frame(failure, unpacker.pack(*v), seq, 7, 9) for v in values)
-        assert [fields(m) for m in pymavlink_parse(packet)] == [fields(m) for m in frames.parse(packet)]
