@@ -18,9 +18,7 @@ CRC (CRC-16/MCRF4XX with CRC_EXTRA, through ``fastcrc`` as pymavlink uses it):
 """
 from __future__ import annotations
 
-import operator
 import struct
-from typing import Callable, Sequence
 
 from fastcrc.crc16 import mcrf4xx
 
@@ -147,60 +145,6 @@ def payloads(data: bytes) -> tuple[tuple[int, ...], bytes] | None:
         ids.append(msg_id)
         pos = end + _CRC_LEN
     return tuple(ids), b"".join(parts)
-
-
-def picker(keys) -> Callable[[Sequence], tuple]:
-    """The items at ``keys`` of a sequence, as a tuple, in one C call (``operator.itemgetter``, which returns a
-    bare item for one key)."""
-    keys = list(keys)
-    if len(keys) >= 2:
-        return operator.itemgetter(*keys)
-    return (lambda seq: (seq[keys[0]],)) if keys else (lambda seq: ())
-
-
-class Layout:
-    """Packets of unsigned frames of ``ids`` (of :data:`FAST_IDS`), in this order, each but the last at its full
-    size: every frame at a fixed place, only the last one's payload trimmed or not (as the step path's encoders
-    make them: their payloads before the last end in a non-zero byte). :meth:`payload` reads one as
-    :func:`payloads` does, with one ``struct`` unpack of all its headers and one CRC per frame, instead of
-    walking the frames one by one (the demand bundle's three: 13 µs, measured on the step path)."""
-
-    def __init__(self, ids) -> None:
-        self.ids = tuple(ids)
-        fmt, fixed, spans, self._checks, at = "<", [], [], [], 0
-        for msg_id in self.ids[:-1]:   # header: magic, len, incompat (3s), id (3s); then payload; CRC
-            crc_extra, full = _FAST[msg_id]
-            fmt += f"3s4x3s{full}xH"
-            fixed += [bytes((mav.PROTOCOL_MARKER_V2, full, 0)), _ID_BYTES[msg_id][0]]
-            spans.append(slice(at + _HEADER_LEN, at + _HEADER_LEN + full))
-            self._checks.append((at + 1, at + _HEADER_LEN + full, crc_extra))
-            at += _HEADER_LEN + full + _CRC_LEN
-        self._heads = struct.Struct(fmt + "3s4x3s")
-        self._last_at, (self._last_extra, self._full) = at, _FAST[self.ids[-1]]
-        before = 3 * len(self._checks)   # the headers' tuple: (head, id, crc) per frame before the last, (head, id)
-        self._crcs = picker(range(2, before, 3))
-        self._fixed = picker([k for k in range(before + 2) if k % 3 != 2 or k >= before])
-        self._spans = picker(spans)
-        last_id = _ID_BYTES[self.ids[-1]][0]
-        self._expected = [tuple(fixed) + (bytes((mav.PROTOCOL_MARKER_V2, mlen, 0)), last_id)
-                          for mlen in range(self._full + 1)]   # by the last frame's payload length
-
-    def payload(self, data: bytes) -> bytes | None:
-        """The payloads of ``data``, each zero-padded to its full size, joined (``payloads(data)[1]``), when
-        ``data`` is such a packet; None otherwise (:func:`payloads` then decides)."""
-        size = len(data)
-        mlen = size - self._last_at - _HEADER_LEN - _CRC_LEN
-        if not 1 <= mlen <= self._full:
-            return None
-        heads = self._heads.unpack_from(data)
-        if self._fixed(heads) != self._expected[mlen]:
-            return None
-        for (start, end, crc_extra), crc in zip(self._checks, self._crcs(heads)):
-            if crc != mcrf4xx(crc_extra, mcrf4xx(data[start:end], 0xFFFF)):
-                return None
-        if data[-2] | data[-1] << 8 != mcrf4xx(self._last_extra, mcrf4xx(data[self._last_at + 1:-2], 0xFFFF)):
-            return None
-        return b"".join((*self._spans(data), data[self._last_at + _HEADER_LEN:-2], _ZEROS[:self._full - mlen]))
 
 
 def _frame_bytes(data: bytes):

@@ -33,6 +33,7 @@ Decisions:
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from dataclasses import dataclass
 from enum import Enum, IntFlag
@@ -352,7 +353,7 @@ def is_demand_bundle(data: bytes) -> bool:
     read is kept (the last packet only, by identity), so that the decode does not read the frames again."""
     global _last_read
     data = bytes(data)
-    read = _read_bundle(data)
+    read = frames.payloads(data)
     _last_read = (data, read)   # one assignment: a decode on another thread sees this pair or the one before
     return read is not None and _bundle_ids_ok(read[0])
 
@@ -386,8 +387,6 @@ _WITH_STATE, _WITHOUT_STATE = (_EFF, _ACT, _DEM), (_EFF, _DEM)   # the simulator
 _BUNDLE_STRUCTS = {ids: struct.Struct("<" + "".join(mav.mavlink_map[i].unpacker.format[1:] for i in ids))
                    for ids in (_WITH_STATE, _WITHOUT_STATE)}
 _SIZES = {i: mav.mavlink_map[i].unpacker.size for i in _BUNDLE_IDS}   # full payloads: 125, 81, 151 bytes
-_BUNDLE_LAYOUTS = (frames.Layout(_WITHOUT_STATE), frames.Layout(_WITH_STATE))   # by: has the second frame its id?
-_ACT_ID_AT, _ACT_ID = slice(_SIZES[_EFF] + 19, _SIZES[_EFF] + 22), _ACT.to_bytes(3, "little")
 _THETA, _G = 3, 6   # in the tuple: MPCA_EFFECTIVENESS's theta[3], effectiveness[24] (its surface_count at 30)
 _POS, _RATE = 34, 42                   # with state: MPCA_ACTUATOR_STATE's position[8], rate[8] (31..33: stamp)
 _DEM_BYTE = 206                        # with state: where MPCA_DEMAND's payload starts in the bytes
@@ -399,7 +398,7 @@ _READERS: dict = {}
 def _bundle_reader(ids: tuple, m: int, n: int):
     """(the padding's values from a bundle's tuple, the demand's float32 bytes from its payloads in
     :func:`_demand`'s order: y_des, G (3×8), preview (n rows), [position, rate (m each)]), as two functions
-    (``frames.picker``: one C call each); made once per (bundle, m, n)."""
+    (``operator.itemgetter``: one C call each); made once per (bundle, m, n)."""
     key = (ids, m, n)
     if key not in _READERS:
         dem = _DEM_AT[ids == _WITH_STATE]
@@ -410,15 +409,16 @@ def _bundle_reader(ids: tuple, m: int, n: int):
         if pos_at is not None:
             padding += [*range(_POS + m, _POS + MAX_SURFACES), *range(_RATE + m, _RATE + MAX_SURFACES)]
             spans += [(pos_at, m), (rate_at, m)]
-        _READERS[key] = (frames.picker(padding), frames.picker([slice(at, at + 4 * count) for at, count in spans]))
+        _READERS[key] = (_getter(padding), _getter([slice(at, at + 4 * count) for at, count in spans]))
     return _READERS[key]
 
 
-def _read_bundle(data: bytes) -> tuple[tuple[int, ...], bytes] | None:
-    """``frames.payloads(data)``, read through the fixed layout of the simulator's bundle when it is one."""
-    layout = _BUNDLE_LAYOUTS[data[_ACT_ID_AT] == _ACT_ID]
-    payload = layout.payload(data)
-    return frames.payloads(data) if payload is None else (layout.ids, payload)
+def _getter(indices: list):
+    """The values at ``indices`` of a tuple, as a tuple, in one C call (``operator.itemgetter``, which returns a
+    bare value for one index)."""
+    if len(indices) >= 2:
+        return operator.itemgetter(*indices)
+    return (lambda v: (v[indices[0]],)) if indices else (lambda v: ())
 
 
 def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
@@ -429,7 +429,7 @@ def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
     array, the parts views of it)."""
     packet, read = _last_read
     if packet is not data:
-        read = _read_bundle(data)
+        read = frames.payloads(data)
     if read is None or read[0] not in _BUNDLE_STRUCTS:
         return None
     ids, payload = read
@@ -606,7 +606,6 @@ def encode_commands_fields(time_usec: int, run_id: int, sequence: int, command_r
 
 _SURFACE_COMMANDS = mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS
 _COMMANDS = mav.mavlink_map[_SURFACE_COMMANDS].unpacker
-_ANSWER = frames.Layout((_SURFACE_COMMANDS,))
 _NO_BITS = (0,) * MAX_SURFACES
 _METHOD_VALUES = frozenset(int(method) for method in Method)
 
@@ -635,15 +634,12 @@ def decode_commands_packet(data: bytes, m: int | None = None) -> CommandsReport:
     read at once (:func:`_valid_commands`), any other well-formed one through its record (``frames.split``),
     anything else through pymavlink."""
     data = bytes(data)
-    payload = _ANSWER.payload(data)   # one frame, the common case
-    if payload is None:
-        read = frames.payloads(data)
-        if read is None or read[0][0:1] != (_SURFACE_COMMANDS,):
-            return decode_commands(parse_packet(data)[0], m)
-        payload = read[1]
-    report = _valid_commands(payload, m)
+    read = frames.payloads(data)
+    if read is None or read[0][0:1] != (_SURFACE_COMMANDS,):
+        return decode_commands(parse_packet(data)[0], m)
+    report = _valid_commands(read[1], m)
     if report is None:
-        report = _commands(frames.record(_SURFACE_COMMANDS, payload[:_COMMANDS.size]), m)
+        report = _commands(frames.record(_SURFACE_COMMANDS, read[1][:_COMMANDS.size]), m)
     return report
 
 

@@ -376,33 +376,9 @@ def test_the_answer_encoder_checks_what_it_did():
 def test_the_endpoints_bundle_check_and_decode_read_the_frames_once(monkeypatch):
     one, other = (wire.encode_demand(random_demand(), run_id=run, time_usec=0) for run in (1, 2))
     reads = []
-    read_bundle = wire._read_bundle
-    monkeypatch.setattr(wire, "_read_bundle", lambda data: reads.append(data) or read_bundle(data))
+    payloads = frames.payloads
+    monkeypatch.setattr(frames, "payloads", lambda data: reads.append(data) or payloads(data))
     assert wire.is_demand_bundle(one)
     assert wire.decode_demand_packet(one, M).run_id == 1 and reads == [one]
     assert wire.decode_demand_packet(other, M).run_id == 2 and reads == [one, other]   # not the kept read
     assert not wire.is_demand_bundle(one[:-1]) and wire.decode_demand_packet(other, M).run_id == 2
-
-
-def test_a_fixed_layout_reads_what_payloads_reads_or_steps_aside():
-    """frames.Layout.payload: the same bytes as frames.payloads for a packet of its frames in its order (the last
-    one trimmed or not), None for anything else: cut, corrupted, extended, other frames or order."""
-    bundles = [wire.encode_demand(random_demand(state, rows), run_id=5, time_usec=1, failure_mask=mask)
-               for state, rows, mask in ((True, 10, 0), (True, 0, 3), (False, 4, 0), (False, 0, 1))]
-    answers = [wire.encode_commands(random_report(m)) for m in (1, M, 8)]
-    layouts = [frames.Layout(ids) for ids in ((53000, 53001, 53002), (53000, 53002), (53004,))]
-    taken = 0
-    for packet in bundles + answers:
-        cases = [packet, packet[:-1], packet + b"\x00", packet + packet, packet[1:]]
-        cases += [corrupted(packet, int(RNG.integers(len(packet)))) for _ in range(30)]
-        cases += [b"".join(reversed(list(frames.spans(packet))))]
-        for data in cases:
-            read = frames.payloads(data)
-            for layout in layouts:
-                got = layout.payload(data)
-                if got is not None:
-                    taken += 1
-                    assert read == (layout.ids, got)
-            if data is packet:
-                assert any(layout.payload(data) is not None for layout in layouts)
-    assert taken >= len(bundles + answers)
