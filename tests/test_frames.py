@@ -365,7 +365,8 @@ def test_the_answer_encoder_checks_what_it_did():
     for change, match in (({"method": 9}, "Method"), ({"method": [1]}, "Method"), ({"sequence": 2**32}, "sequence"),
                           ({"run_id": -1}, "run_id"), ({"time_usec": True}, "time_usec"),
                           ({"iterations": 2**16}, "iterations"), ({"status_flags": 2**16}, "status_flags"),
-                          ({"saturation": [0, 0, 0, 0, 0, 16]}, "saturation"), ({"unallocated": np.zeros(2)}, "unallocated"),
+                          ({"saturation": [0, 0, 0, 0, 0, 16]}, "saturation"),
+                          ({"unallocated": np.zeros(2)}, "unallocated"),
                           ({"command_rad": np.zeros(9)}, "command_rad")):
         with pytest.raises(ValueError, match=match):
             wire.encode_commands(wire.CommandsReport(**(good | change)))

@@ -10,16 +10,20 @@ its events (demands and failure reports), in this one process:
 - ``wire``: ``WireLink.step``, the daemon's per-packet path without a transport (encode the demand bundle,
   ``PacketServer.demand``: decode, checks, the deadline monitor's step; ``PacketServer.commands_packet``; parse and
   decode the answer);
+- ``wire - allocator, paired``: per step, ``WireLink.step`` minus the allocator's step on the same demand in
+  float32, the two timed back to back in alternating order (``paired_replay``): the wire's own cost, which the
+  difference of the two separate replays' p50 above shows only when the machine keeps its speed between them;
 - the codec stages of that step, timed one by one in a replay of their own: ``encode demand``
   (``wire.encode_demand``), ``decode demand`` (``wire.decode_demand_packet``), ``encode answer``
   (``PacketServer.commands_packet``), ``decode answer`` (``wire.decode_commands_packet``; for a revision without it,
   ``wire.decode_commands`` of ``wire.parse_packet``, as the wire link did then).
 
-``--baseline REV`` also loads ``schemas/wire.py``, ``schemas/frames.py`` and ``service/packets.py`` as they are at git
-revision REV (beside the current ones, sharing the contract and the generated codec) and times the wire step and
-the stages with them too, interleaved with the current codec's, so that both see the same machine; the rest
-(monitor, allocator, the wire link) is the current code. Each timed call runs with the garbage collector off, as on the daemon's step path. The machine's
-speed is printed next to the numbers: ``sum(range(1000))``, best of 5 (``python -m timeit`` measures the same).
+``--baseline REV`` also loads ``schemas/wire.py``, ``schemas/frames.py`` and ``service/packets.py`` as they are at
+git revision REV (beside the current ones, sharing the contract and the generated codec) and times the wire step
+and the stages with them too, interleaved with the current codec's, so that both see the same machine; the rest
+(monitor, allocator, the wire link) is the current code. Each timed call runs with the garbage collector off, as
+on the daemon's step path. The machine's speed is printed next to the numbers: ``sum(range(1000))``, best of 5
+(``python -m timeit`` measures the same).
 Prints p50/p99 in µs; ``--json FILE`` writes them.
 """
 from __future__ import annotations
@@ -135,6 +139,25 @@ def replay(link, events, times: list) -> None:
             times.append(timed(link.step, item)[0])
 
 
+def paired_replay(codec, vehicle, events, rounded, out: list) -> None:
+    """``WireLink.step`` on ``codec`` and ``Allocator(vehicle, "mpca").step`` on the same demand rounded to the
+    wire's float32 (``rounded``), step by step, in alternating order, appending each step's difference (s) to
+    ``out``: the wire's own cost, with the machine's drift between two replays cancelled (the shared machine's
+    speed moves by tens of percent within seconds)."""
+    gc.collect()
+    allocator = Allocator(vehicle, "mpca")
+    with codec_in_use(codec):
+        link = WireLink(vehicle)
+        for k, ((kind, item), (_, same)) in enumerate(zip(events, rounded)):
+            if kind == "failure":
+                link.set_failure(item)
+                allocator.set_failure(item)
+            elif k % 2:
+                out.append(timed(link.step, item)[0] - timed(allocator.step, same)[0])
+            else:
+                out.append(-timed(allocator.step, same)[0] + timed(link.step, item)[0])
+
+
 def stage_replay(codec, vehicle, events, out: dict) -> None:
     """``WireLink.step``'s stages one by one on ``codec`` through ``events``: each stage's seconds appended to
     ``out[stage]`` (the packet server's own step, between decode and encode, untimed)."""
@@ -186,6 +209,7 @@ def main(argv=None) -> int:
     calibration = [calibration_us()]
     allocator, allocator_f32 = [], []
     wire_step = {name: [] for name in codecs}
+    paired = {name: [] for name in codecs}
     stages = {name: {stage: [] for stage in STAGES} for name in codecs}
     for _ in range(args.rounds):
         replay(Allocator(vehicle, "mpca"), events, allocator)
@@ -194,12 +218,14 @@ def main(argv=None) -> int:
             with codec_in_use(codec):
                 replay(WireLink(vehicle), events, wire_step[name])
             stage_replay(codec, vehicle, events, stages[name])
+            paired_replay(codec, vehicle, events, rounded, paired[name])
         calibration.append(calibration_us())
 
     report = {"scenario": args.scenario, "duration_s": args.duration, "rounds": args.rounds,
               "calibration_sum_range_1000_us": calibration, "allocator_step": summary(allocator),
               "allocator_step_float32_demands": summary(allocator_f32),
               "codecs": {name: {"wire_step": summary(wire_step[name]),
+                                "wire_minus_allocator_paired": summary(paired[name]),
                                 "stages": {stage: summary(stages[name][stage]) for stage in STAGES}}
                          for name in codecs}}
     for name, r in report["codecs"].items():
@@ -214,6 +240,7 @@ def main(argv=None) -> int:
             ("allocator step, float32 demands", report["allocator_step_float32_demands"])]
     for name, r in report["codecs"].items():
         rows += [(f"{name}: wire step", r["wire_step"])] + [(f"{name}: {s}", r["stages"][s]) for s in STAGES]
+        rows.append((f"{name}: wire - allocator, paired", r["wire_minus_allocator_paired"]))
     for label, r in rows:
         print(f"{label:<40} {r['p50_us']:>8.1f} {r['p99_us']:>8.1f} {r['n']:>6}")
     for name, r in report["codecs"].items():
