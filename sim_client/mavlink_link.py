@@ -29,6 +29,22 @@ def parse_target(address: str) -> tuple[str, int]:
     return host, int(port)
 
 
+_COMMANDS_ID = mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS.to_bytes(3, "little")
+
+
+def read_datagram(data: bytes) -> tuple:
+    """(the answer's report or None, the other messages) of one datagram; WireError when any of its frames is not
+    valid MAVLink 2 (the datagram is then ignored). The allocator's answer (MPCA_SURFACE_COMMANDS, then
+    HIL_ACTUATOR_CONTROLS) is read from its bytes (``wire.decode_commands_packet``) and only the rest by
+    pymavlink: half the time of parsing the whole datagram with it (~110 -> ~60 µs, measured)."""
+    answer_first = len(data) >= 12 and data[0] == mav.PROTOCOL_MARKER_V2 and not data[2] and data[7:10] == _COMMANDS_ID
+    cut = 12 + data[1] if answer_first else 0   # where its first frame ends (unsigned MAVLink 2: header 10, CRC 2)
+    if not 0 < cut <= len(data):
+        return None, wire.parse_packet(data)
+    report = wire.decode_commands_packet(data[:cut])
+    return report, wire.parse_packet(data[cut:]) if cut < len(data) else []
+
+
 class MavlinkLink(TransportLink):
     """A :class:`TransportLink` on a UDP socket bound to 127.0.0.1 (any port)."""
 
@@ -86,9 +102,11 @@ class MavlinkLink(TransportLink):
                     self.set_alive(False)
                 continue
             try:
-                messages = wire.parse_packet(data)
+                report, messages = read_datagram(data)
             except wire.WireError:
                 continue
+            if report is not None:
+                self.deliver_commands(report)
             for message in messages:
                 msg_id = message.get_msgId()
                 if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:

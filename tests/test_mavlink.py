@@ -315,3 +315,44 @@ def test_the_traffic_written_to_a_tlog_reads_by_name_with_mavlogdump(allocator_p
     plain = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", str(tlog)], capture_output=True,
                            text=True, timeout=60, cwd=ROOT)
     assert "UNKNOWN_53004" in plain.stdout   # what pymavlink's own dialects make of it: hence the wrapper
+
+
+def test_the_links_datagram_reader_gives_pymavlinks_verdicts():
+    """read_datagram (the answer read from its bytes, the rest by pymavlink) against parsing the whole datagram
+    with pymavlink: the same report and messages, or WireError, for answers with HIL_ACTUATOR_CONTROLS after them,
+    cut, corrupted and reordered."""
+    from mpca.schemas import mavlink_mpca as mav
+    from mpca.schemas.contract import Method
+    from mpca.sim_client.mavlink_link import read_datagram
+
+    def whole(data):   # the link's reading before read_datagram
+        messages = wire.parse_packet(data)
+        answers = [m for m in messages if m.get_msgId() == mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS]
+        return [wire.decode_commands(m) for m in answers], [m.get_type() for m in messages if m not in answers]
+
+    def outcome(read, data):
+        try:
+            reports, others = read(data)
+        except wire.WireError as err:
+            return "ignored", err.cause
+        return [(r.sequence, r.command_rad.tolist(), r.method) for r in reports], others
+
+    rng = np.random.default_rng(5)
+    packer = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    answer = wire.encode_commands_fields(1, 2, 3, rng.normal(0, 0.1, 6), np.zeros(3), np.zeros(6, np.uint8),
+                                         Method.MOIC)
+    hil = mav.MAVLink_hil_actuator_controls_message(1, [0.1] * 16, 0, 1).pack(packer)
+    cases = [answer + hil, answer, hil + answer, answer + answer, hil]
+    cases += [(answer + hil)[:cut] for cut in range(1, len(answer + hil), 9)]
+    for _ in range(40):
+        data = bytearray(answer + hil)
+        data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+        cases.append(bytes(data))
+
+    def fast(data):   # as the link reads it now
+        report, messages = read_datagram(data)
+        answers = [m for m in messages if m.get_msgId() == mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS]
+        return ([report] if report is not None else []) + [wire.decode_commands(m) for m in answers], \
+            [m.get_type() for m in messages if m not in answers]
+    for data in cases:
+        assert outcome(fast, data) == outcome(whole, data), data
