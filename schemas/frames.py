@@ -67,8 +67,8 @@ def _flat(cls, fields) -> list:
 
 
 def frame(msg_id: int, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
-    """One unsigned MAVLink 2 frame of message ``msg_id`` with its full-size
-    ``payload`` (the generated ``unpacker``'s layout): byte for byte what pymavlink's ``pack`` makes."""
+    """One unsigned MAVLink 2 frame of message ``msg_id`` with its full-size ``payload`` (the generated
+    ``unpacker``'s layout): byte for byte what pymavlink's ``pack`` makes."""
     payload = payload.rstrip(b"\x00") or b"\x00"
     id_bytes, crc_extra = _ID_BYTES[msg_id]
     body = bytes((len(payload), 0, 0, seq & 0xFF, sysid, compid)) + id_bytes + payload   # the CRC's span
