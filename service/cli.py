@@ -21,6 +21,8 @@ from .monitor import FallbackChain, StepMonitor
 from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
 from .zenoh_transport import ZenohTransport
 
+SIGNAL_POLL_S = 0.2   # how often the main thread looks at the stop flag (and so runs a pending signal's handler)
+
 
 class SlowedAllocator:
     """The primary allocator made slow on purpose (``--inject-delay-ms``), to exercise the fallbacks."""
@@ -185,7 +187,10 @@ def main(argv=None) -> int:
         except UsageError as err:
             print(f"mpca-allocator: {err}", file=sys.stderr)
             return 2
-        stop.wait()
+        # a bounded wait, again and again: a signal delivered to one of Zenoh's threads only flags itself to the
+        # interpreter, which runs the handler when this thread next runs (an unbounded wait once missed SIGTERM)
+        while not stop.wait(SIGNAL_POLL_S):
+            pass
         daemon.stop()
     return 0
 

@@ -28,7 +28,6 @@ import contextlib
 import json
 import math
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -400,7 +399,8 @@ def _keep_serving(telemetry) -> int:
     """``--rerun serve``: the server holds the recording for viewers that connect late; stop on Ctrl-C."""
     print(f"{PROG}: serving the recording until Ctrl-C", file=sys.stderr, flush=True)
     try:
-        threading.Event().wait()
+        while True:   # bounded sleeps: Ctrl-C delivered to another thread is only acted on when this one runs
+            time.sleep(0.2)
     except KeyboardInterrupt:
         pass
     finally:
