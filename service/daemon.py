@@ -144,7 +144,9 @@ class AllocatorDaemon:
                     packet = self.server.status_packet(timing)
                     for transport in self.transports:
                         transport.publish_status(packet)
-            if went_stale:   # the run has ended or paused: set the next run's solvers up now, outside the lock
+            if went_stale or not self.monitor.has_spare:
+                # the next run's chain, set up outside the lock as soon as a run has taken the last one (not when
+                # it goes stale: a run starting then would find none ready and pay the set-up in its first step)
                 self.monitor.make_spare()
 
     def _hold_if_stale(self, now: float) -> bool:

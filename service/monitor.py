@@ -238,9 +238,14 @@ class StepMonitor:
         self._warm(chain)
         return chain
 
+    @property
+    def has_spare(self) -> bool:
+        """Whether the next run's chain is ready (always, without a chain maker: a new run resets the chain)."""
+        return self._make_chain is None or self._spare is not None
+
     def make_spare(self) -> None:
-        """Make and set up the next run's chain now, in idle time (the daemon calls it outside the step lock,
-        when a run has gone stale), so that the first demand of the next run pays no solver set-up."""
+        """Make and set up the next run's chain now, in idle time (the daemon's watchdog calls it outside the step
+        lock whenever a run has taken the last one), so that the first demand of the next run pays no set-up."""
         if self._make_chain is not None and self._spare is None:
             self._spare = self._prepared_chain()
 

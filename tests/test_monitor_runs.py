@@ -213,3 +213,41 @@ def test_recent_samples_keep_the_last_rows_and_give_numpys_percentiles():
             assert sorted(map(tuple, ring.values())) == sorted(map(tuple, kept))
             q = [0, 12.5, 50, 99, 99.9, 100]
             np.testing.assert_allclose(ring.percentiles(q), np.percentile(kept, q, axis=0), rtol=0, atol=1e-15)
+
+
+def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
+    """A run that takes the spare chain gets the next one made by the watchdog in idle time, while it is still
+    active, so a run that starts the moment it goes stale finds a chain ready (made only on going stale, it was
+    still being set up then, and that run's first step paid for it)."""
+    import time
+
+    from mpca.schemas import wire
+    from mpca.service.daemon import AllocatorDaemon
+
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    daemon = AllocatorDaemon(monitor)
+    flown = list(demands(600))
+
+    def send(run_id: int, k: int) -> None:
+        d = flown[k]
+        packet = wire.encode_demand(d, run_id=run_id, sequence=k, time_usec=20_000 * k, new_run=k == 0)
+        daemon.serve_demand(packet, time.perf_counter(), lambda outcome, data: None)
+
+    daemon.start([])
+    try:
+        assert monitor.has_spare
+        for k in range(3):       # the first run flies on the warmed-up chain
+            send(1, k)
+        time.sleep(0.15)         # and goes stale
+        send(2, 0)                # the second takes the spare
+        assert not monitor.has_spare
+        k = 1
+        while not monitor.has_spare and k < len(flown):   # and goes on at 50 Hz while the next one is made
+            time.sleep(0.02)
+            send(2, k)
+            k += 1
+        assert monitor.has_spare and monitor.active_run(time.perf_counter()) == 2
+    finally:
+        daemon.stop()
+        import gc
+        gc.unfreeze()
