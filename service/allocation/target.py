@@ -221,7 +221,8 @@ class TargetProblem:
         return (reference * self._scale).ravel() - self._h @ x_start
 
     def _write_vectors(self) -> None:
-        """q, lb, ub of the last :meth:`update`: q = −2(P_r Kᵀ S_y r_k + R_r u^p), and the state limits less Phi x^r_0."""
+        """q, lb, ub of the last :meth:`update`: q = −2(P_r Kᵀ S_y r_k + R_r u^p), the state limits less
+        Phi x^r_0."""
         qp, s = self._qp, self.settings
         x_start, reference, preferred = self._step
         residual = self._residual(x_start, reference)
