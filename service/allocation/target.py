@@ -146,14 +146,15 @@ class TargetProblem:
         self._fixed = np.zeros(m, dtype=bool)   # surfaces that no longer follow commands (configure)
         self._free = np.zeros(nx * N)   # Phi x^r_0 of the last update
         self._exact = None     # the affine map of the exact u^p and its trajectory (configure), where there is one
-        self._step = None      # (x^r_0, preview, u^p) of the last update, while its vectors are unwritten
+        self._step = None      # (x^r_0, preview, u^p) of the last update
+        self._unwritten = False   # whether its vectors still wait to be written into the QP
         self._exact_z = None   # the last unconstrained solution's z (its trajectory is in _stacked)
 
     @property
     def qp(self) -> QuadraticProgram:
         """The QP, with step k's vectors q, lb, ub written: :meth:`update` leaves them to the first use, since a
         step that ends on the unconstrained solution needs none of them."""
-        if self._step is not None:
+        if self._unwritten:
             self._write_vectors()
         return self._qp
 
@@ -174,7 +175,7 @@ class TargetProblem:
         u^p leaves them at their lock (W⁻¹ = 0 on them). ``preferred_rad`` δ_p (m,; 0 without): u_0 of eq. 12
         (:meth:`preferred_input`)."""
         qp, N, m, s = self._qp, self.horizon, self.model.m, self.settings
-        self._step = None
+        self._unwritten = False
         self._fixed = np.zeros(m, dtype=bool) if fixed is None else np.asarray(fixed, dtype=bool)
         c_bar = np.kron(np.eye(N), (scale[:, None] * g) @ self.model.c_act)
         self._k, self._h = c_bar @ self._gamma, c_bar @ self._phi
@@ -213,7 +214,7 @@ class TargetProblem:
             matrix, offset = self._exact[:2]
             self._stacked = offset + matrix @ np.concatenate((reference.ravel(), x_start))
             preferred = self._stacked[:self.xs0].reshape(self.horizon, -1)
-        self._step = (x_start, reference, preferred)
+        self._step, self._unwritten = (x_start, reference, preferred), True
         return preferred
 
     def _residual(self, x_start: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -230,7 +231,7 @@ class TargetProblem:
                                        + s.input_weight * preferred.ravel())
         np.subtract(self._x_lo, self._free, out=qp.lb[self.r_x:])
         np.subtract(self._x_hi, self._free, out=qp.ub[self.r_x:])
-        self._step = None
+        self._unwritten = False
 
     def preferred_input(self, residual: np.ndarray) -> np.ndarray:
         """u^p (N, m) of eq. 12 for the scaled preview residual r_k = S_y r − H x^r_0 (eq. 11).

@@ -102,13 +102,14 @@ class TrackingProblem:
         lb[self.r_e:] = 0.0
         self._qp = QuadraticProgram(P=p_matrix, q=q, A=matrix, lb=lb, ub=ub)
         self._g_terminal = None
-        self._step = None   # (x̄_0, [u^r; x^r]) of the last update, while its bounds are unwritten
+        self._step = None   # (x̄_0, [u^r; x^r]) of the last update
+        self._unwritten = False   # whether its bounds still wait to be written into the QP
 
     @property
     def qp(self) -> QuadraticProgram:
         """The QP, with step k's bounds written: :meth:`update` leaves them to the first use, since a step that
         ends on the unconstrained solution needs none of them."""
-        if self._step is not None:
+        if self._unwritten:
             self._write_bounds()
         return self._qp
 
@@ -124,7 +125,7 @@ class TrackingProblem:
         and Ψ when G moved by more than ``terminal_refresh_change`` since it was last computed or on
         ``refresh_terminal`` (a failure); then the unconstrained solution's maps for these weights."""
         qp, N = self._qp, self.horizon
-        self._step = None
+        self._unwritten = False
         q_i = _state_weight(scale[:, None] * g, self.model, self.settings)
         self._q_block.write(qp.P, 2 * q_i)
         if refresh_terminal or self._needs_new_terminal(g):
@@ -184,12 +185,14 @@ class TrackingProblem:
         """Step k from x̄_0 = x_k − x^r_0, the target x^r_1..x^r_N (N, 2m) and u^r (N, m); the bounds are written
         when :attr:`qp` is next used."""
         self._step = (x_error, np.concatenate((u_reference.ravel(), x_reference.ravel())))
+        self._unwritten = True
 
     def _write_bounds(self) -> None:
         """The last :meth:`update`'s bounds: A x̄_0 on the first model rows, the limits less the target."""
         qp, nx, N, m = self._qp, 2 * self.model.m, self.horizon, self.model.m
         u_lower, u_upper, x_lower, x_upper = self._limits
-        (x_error, reference), self._step = self._step, None
+        x_error, reference = self._step
+        self._unwritten = False
         u_reference, x_reference = reference[:m * N].reshape(N, m), reference[m * N:].reshape(N, nx)
         qp.lb[self.r_dyn:self.r_dyn + nx] = qp.ub[self.r_dyn:self.r_dyn + nx] = self.model.a @ x_error
         np.subtract(u_lower, u_reference, out=per_step(qp.lb, self.r_u, m, N))
