@@ -139,32 +139,30 @@ class AllocatorDaemon:
                 next_status += STATUS_PERIOD_S
                 timing = self.server.status_timing()
             with self._lock:         # the rest under it, so statuses go out in the order of what they report
-                went_stale = self._hold_if_stale(now)
+                self._hold_if_stale(now)
                 if timing is not None:
                     packet = self.server.status_packet(timing)
                     for transport in self.transports:
                         transport.publish_status(packet)
-            if went_stale or not self.monitor.has_spare:
+            if not self.monitor.has_spare:
                 # the next run's chain, set up outside the lock as soon as a run has taken the last one (not when
                 # it goes stale: a run starting then would find none ready and pay the set-up in its first step)
                 self.monitor.make_spare()
 
-    def _hold_if_stale(self, now: float) -> bool:
-        """Publish the STALE hold when it is due; True the first time (the run just went stale: the monitor's
-        ``active_run``, which does not count the time spent refusing other runs' demands)."""
+    def _hold_if_stale(self, now: float) -> None:
+        """Publish the STALE hold when it is due (the run has gone stale: the monitor's ``active_run``, which does
+        not count the time spent refusing other runs' demands)."""
         if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s or \
                 self.monitor.active_run(now) is not None:
-            return False
+            return
         if self._stale_published_s is not None and now - self._stale_published_s < 0.999 * self.period_s:
-            return False
-        first = self._stale_published_s is None
-        if first:
+            return
+        if self._stale_published_s is None:
             log.warning("no demand for %d periods: holding the last command (STALE)", STALE_PERIODS)
         outcome = self.monitor.stale(now)
         for transport in self.transports:
             transport.publish_stale(outcome)
         self._stale_published_s = now
-        return first
 
     def _log_step(self, outcome) -> None:
         """Hand the step's demand, preview and the primary's own plan one step ahead to the Rerun telemetry."""

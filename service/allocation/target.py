@@ -144,7 +144,6 @@ class TargetProblem:
                                     ub=np.full(rows, INFINITY))
         self._k = self._h = None     # K = S_y C̄ Gamma, H = S_y C̄ Phi for the G in use
         self._fixed = np.zeros(m, dtype=bool)   # surfaces that no longer follow commands (configure)
-        self._free = np.zeros(nx * N)   # Phi x^r_0 of the last update
         self._exact = None     # the affine map of the exact u^p and its trajectory (configure), where there is one
         self._step = None      # (x^r_0, preview, u^p) of the last update
         self._unwritten = False   # whether its vectors still wait to be written into the QP
@@ -207,7 +206,7 @@ class TargetProblem:
     def update(self, x_start: np.ndarray, reference: np.ndarray) -> np.ndarray:
         """Step k from x^r_0 and the preview r_{k+1..k+N} (N, 3), after :meth:`configure`; returns the u^p (N, m)
         of eq. 12 (:meth:`preferred_input`). The vectors q, lb, ub are written when :attr:`qp` is next used."""
-        self._free, self._exact_z = self._phi @ x_start, None
+        self._exact_z = None
         if self._exact is None:
             preferred = self.preferred_input(self._residual(x_start, reference))
         else:
@@ -229,8 +228,9 @@ class TargetProblem:
         residual = self._residual(x_start, reference)
         qp.q[self.u0:self.xs0] = -2 * (s.output_slack_weight * self._k.T @ residual
                                        + s.input_weight * preferred.ravel())
-        np.subtract(self._x_lo, self._free, out=qp.lb[self.r_x:])
-        np.subtract(self._x_hi, self._free, out=qp.ub[self.r_x:])
+        free = self._phi @ x_start
+        np.subtract(self._x_lo, free, out=qp.lb[self.r_x:])
+        np.subtract(self._x_hi, free, out=qp.ub[self.r_x:])
         self._unwritten = False
 
     def preferred_input(self, residual: np.ndarray) -> np.ndarray:
@@ -273,5 +273,5 @@ class TargetProblem:
         """(u^r (N, m), x^r_1..x^r_N (N, 2m)) from a solution, the states by eq. 10 from the last x^r_0."""
         N, m = self.horizon, self.model.m
         u = z[self.u0:self.xs0]
-        x = self._stacked[self.xs0:] if z is self._exact_z else self._free + self._gamma @ u   # the same, computed
+        x = self._stacked[self.xs0:] if z is self._exact_z else self._phi @ self._step[0] + self._gamma @ u
         return u.reshape(N, m), x.reshape(N, 2 * m)
