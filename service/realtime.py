@@ -1,7 +1,15 @@
 """Deployment options of a real-time process, shared by ``mpca-allocator`` and ``mpca-sim`` (``docs/design.md`` §6).
 
-All off by default; each applies to the whole process (every thread it has, and every thread it starts later,
-which inherits them), so the CLIs apply them before they open a Zenoh session or start a thread:
+Each applies to the whole process (every thread it has, and every thread it starts later, which inherits them), so
+the CLIs apply them before they open a Zenoh session or start a thread:
+
+- ``--sched-slice-us US`` (on by default, 100 µs; 0 asks for nothing, the kernel's default slice stays): the time
+  slice the process asks of the kernel's fair scheduler (EEVDF, Linux 6.12 and later; ``sched_setattr``,
+  unprivileged). A task that asks for a shorter slice gets an earlier virtual deadline, so it is picked sooner
+  when it wakes among busy ones: the step path's wake-ups wait less behind CPU-bound processes, at no cost to a
+  process that mostly sleeps. An older kernel ignores the request.
+
+Off by default:
 
 - ``--rt-priority N``: SCHED_FIFO at priority N (1..99). Where the process may not (no CAP_SYS_NICE, no RT
   budget), a warning says so and the process runs on at its normal priority.
@@ -19,23 +27,33 @@ import argparse
 import ctypes
 import logging
 import os
+import platform
+import struct
 import sys
 
 log = logging.getLogger("mpca.realtime")
 
 SWITCH_INTERVAL_S = 0.0002   # 0.2 ms, against Python's 5 ms
+SCHED_SLICE_US = 100          # the shortest slice the kernel accepts (100 µs .. 100 ms)
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}   # syscall numbers
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The three options, as both CLIs offer them."""
-    group = parser.add_argument_group("real-time deployment (all off by default)")
+    group = parser.add_argument_group("real-time deployment")
+    group.add_argument("--sched-slice-us", type=int, metavar="US", default=SCHED_SLICE_US,
+                       help="time slice asked of the fair scheduler, 100..100000 us, so that a waking thread is "
+                            "picked sooner among busy ones (Linux 6.12+, unprivileged); 0: no request, the kernel's "
+                            "default stays (default: %(default)s)")
     group.add_argument("--rt-priority", type=int, metavar="N", default=None,
-                       help="run every thread under SCHED_FIFO at priority N (1..99); a warning if not permitted")
+                       help="run every thread under SCHED_FIFO at priority N (1..99); a warning if not permitted "
+                            "(default: off)")
     group.add_argument("--cpu", metavar="LIST", default=None,
-                       help="pin the process to these CPUs, e.g. 1 or 0,1 or 0-3")
+                       help="pin the process to these CPUs, e.g. 1 or 0,1 or 0-3 (default: off)")
     group.add_argument("--lock-memory", action="store_true",
-                       help="lock all present and future memory (mlockall): no page faults on the step path")
+                       help="lock all present and future memory (mlockall): no page faults on the step path "
+                            "(default: off)")
 
 
 def parse_cpus(text: str) -> set[int]:
@@ -58,11 +76,33 @@ def _threads() -> list[int]:
         return [0]
 
 
+def request_slice(slice_us: int) -> str | None:
+    """Ask the fair scheduler for a ``slice_us`` time slice for every thread (``sched_setattr``, SCHED_OTHER with
+    ``sched_runtime``; each thread's nice value kept); threads started later inherit it. A warning where the
+    kernel refuses, else None. ValueError outside 100..100 000 µs."""
+    if not 100 <= slice_us <= 100_000:
+        raise ValueError(f"--sched-slice-us {slice_us}: expected 100..100000 (or 0: no request)")
+    number = _SCHED_SETATTR.get(platform.machine())
+    if number is None:
+        return f"--sched-slice-us {slice_us}: not supported on {platform.machine()}; the kernel's slice kept"
+    libc = ctypes.CDLL(None, use_errno=True)
+    for tid in _threads():
+        nice = os.getpriority(os.PRIO_PROCESS, tid)
+        # struct sched_attr (version 0, 48 bytes): size, policy, flags, nice, priority, runtime, deadline, period
+        attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQ", 48, os.SCHED_OTHER, 0, nice, 0, slice_us * 1000,
+                                                       0, 0))
+        if libc.syscall(number, tid, attr, 0) != 0:
+            return f"--sched-slice-us {slice_us}: not applied ({os.strerror(ctypes.get_errno())})"
+    return None
+
+
 def apply(args) -> list[str]:
     """Apply what ``args`` asks for; the warnings (also logged) for what could not be done. ValueError for a bad
-    ``--rt-priority`` or ``--cpu`` value."""
+    ``--sched-slice-us``, ``--rt-priority`` or ``--cpu`` value."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     warnings = []
+    if args.sched_slice_us:   # before SCHED_FIFO: it sets the policy back to SCHED_OTHER
+        warnings += filter(None, [request_slice(args.sched_slice_us)])
     if args.cpu is not None:
         cpus = parse_cpus(args.cpu)
         try:
