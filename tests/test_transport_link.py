@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from mpca.schemas import wire
 from mpca.schemas.contract import LOCK_HALF_BAND_RAD, Demand, Failure, FailureKind
@@ -16,10 +17,12 @@ from mpca.schemas.vehicle import load_vehicle
 from mpca.service import cli as daemon_cli
 from mpca.service.monitor import FallbackChain, StepMonitor
 from mpca.service.packets import PacketServer
-from mpca.service.zenoh_session import PROJECT_DEFAULTS, RECONNECT, session_config
+from mpca.service.zenoh_session import LOW_LATENCY, PROJECT_DEFAULTS, RECONNECT, session_config
 from mpca.sim_client import cli as sim_cli
 from mpca.sim_client import transport_link
 from mpca.sim_client.transport_link import TransportLink
+
+from .conftest import free_port
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
@@ -134,6 +137,44 @@ def test_a_zenoh_config_file_is_under_the_command_line_and_over_the_project_defa
     assert json.loads(plain.get_json("transport/link/tx/lease")) == PROJECT_DEFAULTS["transport/link/tx/lease"]
     with pytest.raises(ValueError, match="missing.json5"):
         session_config(config_file=tmp_path / "missing.json5")
+
+
+def transport(config) -> dict:
+    return {key: json.loads(config.get_json(key)) for key in LOW_LATENCY}
+
+
+def test_sessions_use_the_low_latency_transport_unless_a_file_says_lowlatency(tmp_path):
+    assert transport(session_config("peer")) == LOW_LATENCY == {"transport/unicast/lowlatency": True,
+                                                                "transport/unicast/qos/enabled": False}
+    other = tmp_path / "other.json5"
+    other.write_text('{ metadata: { name: "no transport here" } }')
+    assert transport(session_config("peer", config_file=other)) == LOW_LATENCY
+    standard = tmp_path / "standard.json5"
+    standard.write_text("{ transport: { unicast: { lowlatency: false } } }   // Zenoh's default, written out")
+    assert transport(session_config("peer", config_file=standard)) == {"transport/unicast/lowlatency": False,
+                                                                       "transport/unicast/qos/enabled": True}
+
+
+@pytest.mark.parametrize("listener_standard", [True, False])
+def test_a_peer_on_the_standard_transport_talks_to_a_low_latency_one(tmp_path, listener_standard):
+    standard = tmp_path / "standard.json5"
+    standard.write_text("{ transport: { unicast: { lowlatency: false } } }")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    files = (standard, None) if listener_standard else (None, standard)
+    listener = zenoh.open(session_config("peer", listen=[endpoint], config_file=files[0]))
+    connector = zenoh.open(session_config("peer", connect=[endpoint], config_file=files[1]))
+    try:
+        got = []
+        subscriber = listener.declare_subscriber("mpca/test/interop", lambda s: got.append(s.payload.to_bytes()))
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:   # until the subscription has reached the connector
+            connector.put("mpca/test/interop", b"sample")
+            time.sleep(0.05)
+        assert got and got[0] == b"sample"
+        subscriber.undeclare()
+    finally:
+        connector.close()
+        listener.close()
 
 
 def test_both_commands_refuse_a_zenoh_config_they_cannot_read(tmp_path, capsys):

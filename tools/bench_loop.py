@@ -77,10 +77,13 @@ class TimedLink:
 def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[str]:
     command = [sys.executable, "-m", "mpca.service.cli", "--listen", endpoint, "--id", "bench", "--actuators",
                actuators, "--log-level", "WARNING"]
+    command += ["--sched-slice-us", str(args.sched_slice_us)]
     if rt_priority is not None:
         command += ["--rt-priority", str(rt_priority)]
     if args.cpu is not None:
         command += ["--cpu", args.cpu]
+    if args.zenoh_config is not None:
+        command += ["--zenoh-config", str(args.zenoh_config)]
     return command + (["--lock-memory"] if args.lock_memory else [])
 
 
@@ -113,9 +116,9 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
     report = {"load": load, "rt_priority": rt_priority}
     try:
         # as mpca-sim does in every configuration (the switch interval; the options asked for)
-        report["warnings"] = realtime.apply(argparse.Namespace(rt_priority=rt_priority, cpu=args.cpu,
-                                                               lock_memory=args.lock_memory))
-        session = open_session("peer", connect=[endpoint])
+        report["warnings"] = realtime.apply(argparse.Namespace(
+            sched_slice_us=args.sched_slice_us, rt_priority=rt_priority, cpu=args.cpu, lock_memory=args.lock_memory))
+        session = open_session("peer", connect=[endpoint], config_file=args.zenoh_config)
         try:
             for clock, duration in (("lockstep", args.lockstep_duration), ("realtime", args.realtime_duration)):
                 report[clock] = fly(session, scenario, vehicle, clock, duration)
@@ -165,9 +168,13 @@ def main(argv=None) -> int:
     parser.add_argument("--load", type=int, default=0, metavar="K", help="CPU-burning processes (default: 0)")
     parser.add_argument("--rt-priority", type=int, default=None, metavar="N",
                         help="SCHED_FIFO priority of the allocator and the simulator (default: none)")
+    parser.add_argument("--sched-slice-us", type=int, default=realtime.SCHED_SLICE_US, metavar="US",
+                        help="fair-scheduler slice of both, as their CLIs ask (0: no request; default: %(default)s)")
     parser.add_argument("--cpu", default=None, metavar="LIST", help="CPU affinity of both (default: none)")
     parser.add_argument("--lock-memory", action="store_true", help="mlockall in both")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
+    parser.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
+                        help="Zenoh configuration file (JSON5) of both sessions (default: none)")
     parser.add_argument("--json", metavar="FILE", help="write the results as JSON")
     args = parser.parse_args(argv)
     if args.load < 0:
