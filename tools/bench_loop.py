@@ -12,7 +12,9 @@ loop after the command arrived.
 bench's time, and the bench stops them by pid); ``--rt-priority N`` runs the allocator and this simulator under
 SCHED_FIFO N (``--cpu``, ``--lock-memory`` likewise). ``--matrix`` runs the three configurations of the README
 in turn (idle; 2 burners; 4 burners with priority 50). In the same process, the in-process wire link (codec +
-deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the step without Zenoh.
+deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the step without Zenoh: both
+step on each demand of one lockstep flight, back to back in alternating order, and the wire's overhead is the p50
+of the per-step differences (the machine's speed drifts between two separate runs).
 
 Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"configurations": [{"load", "rt_priority", "lockstep": {...},
 "realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...}, "wire_overhead_p50_ms"}``.
@@ -58,20 +60,36 @@ def percentiles(seconds) -> dict:
             "p999_ms": float(np.percentile(ms, 99.9)), "max_ms": float(ms.max()), "steps": int(ms.size)}
 
 
-class TimedLink:
-    """Wall time of each ``step`` of an in-process link."""
+class PairedLinks:
+    """The in-process wire link and the allocator alone stepped on the same demand, back to back in alternating
+    order, each timed (the machine's speed drifts by tens of percent between two separate runs, so the wire's own
+    cost is the per-step difference); the loop flies on the wire link's command."""
 
-    def __init__(self, inner):
-        self.inner, self.times = inner, []
+    def __init__(self, wire, alone):
+        self.wire, self.alone = wire, alone
+        self.wire_s, self.alone_s, self.difference_s = [], [], []
+
+    @staticmethod
+    def _timed(link, demand):
+        start = time.perf_counter()
+        result = link.step(demand)
+        return time.perf_counter() - start, result
 
     def step(self, demand):
-        start = time.perf_counter()
-        result = self.inner.step(demand)
-        self.times.append(time.perf_counter() - start)
+        if len(self.wire_s) % 2:
+            wire_s, result = self._timed(self.wire, demand)
+            alone_s = self._timed(self.alone, demand)[0]
+        else:
+            alone_s = self._timed(self.alone, demand)[0]
+            wire_s, result = self._timed(self.wire, demand)
+        self.wire_s.append(wire_s)
+        self.alone_s.append(alone_s)
+        self.difference_s.append(wire_s - alone_s)
         return result
 
     def set_failure(self, failure):
-        self.inner.set_failure(failure)
+        self.wire.set_failure(failure)
+        self.alone.set_failure(failure)
 
 
 def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[str]:
@@ -156,7 +174,7 @@ def print_report(report: dict) -> None:
                       f"wake {r['simulator_stages_ms']['wake']['p50_ms'] * 1e3:.0f} us")
     for name in ("inprocess_wire_step", "allocator_step"):
         print(_row(name, report[name]))
-    print(f"wire overhead (codec + monitor) at p50: {report['wire_overhead_p50_ms'] * 1e3:.0f} us")
+    print(f"wire overhead (codec + monitor), p50 of the paired differences: {report['wire_overhead_p50_ms'] * 1e3:.0f} us")
 
 
 def main(argv=None) -> int:
@@ -185,11 +203,10 @@ def main(argv=None) -> int:
     report = {"scenario": args.scenario, "configurations": [
         configuration(args, scenario, vehicle, load, priority)
         for load, priority in (MATRIX if args.matrix else ((args.load, args.rt_priority),))]}
-    wire, alone = TimedLink(WireLink(vehicle)), TimedLink(Allocator(vehicle, "mpca"))
-    run(scenario, alone, vehicle=vehicle, duration_s=args.lockstep_duration)
-    run(scenario, wire, vehicle=vehicle, duration_s=args.lockstep_duration)
-    report["inprocess_wire_step"], report["allocator_step"] = percentiles(wire.times), percentiles(alone.times)
-    report["wire_overhead_p50_ms"] = report["inprocess_wire_step"]["p50_ms"] - report["allocator_step"]["p50_ms"]
+    paired = PairedLinks(WireLink(vehicle), Allocator(vehicle, "mpca"))
+    run(scenario, paired, vehicle=vehicle, duration_s=args.lockstep_duration)
+    report["inprocess_wire_step"], report["allocator_step"] = percentiles(paired.wire_s), percentiles(paired.alone_s)
+    report["wire_overhead_p50_ms"] = float(np.median(paired.difference_s)) * 1e3
     print_report(report)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
