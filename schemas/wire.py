@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import operator
+import re
 import struct
 from dataclasses import dataclass
 from enum import Enum, IntFlag
@@ -383,15 +384,42 @@ def decode_demand_packet(data: bytes, m: int) -> DemandPacket:
 _EFF, _ACT, _DEM = _BUNDLE_IDS
 _WITH_STATE, _WITHOUT_STATE = (_EFF, _ACT, _DEM), (_EFF, _DEM)   # the simulator's bundles, its frames in its order
 # Per bundle, the one struct of its payloads as frames.payloads joins them (the generated layouts, one after the
-# other), and where its values sit in that struct's tuple and in those bytes:
+# other), and where its values sit in that struct's tuple and in those bytes (:func:`field_positions`):
 _BUNDLE_STRUCTS = {ids: struct.Struct("<" + "".join(mav.mavlink_map[i].unpacker.format[1:] for i in ids))
                    for ids in (_WITH_STATE, _WITHOUT_STATE)}
 _SIZES = {i: mav.mavlink_map[i].unpacker.size for i in _BUNDLE_IDS}   # full payloads: 125, 81, 151 bytes
-_THETA, _G = 3, 6   # in the tuple: MPCA_EFFECTIVENESS's theta[3], effectiveness[24] (its surface_count at 30)
-_POS, _RATE = 34, 42                   # with state: MPCA_ACTUATOR_STATE's position[8], rate[8] (31..33: stamp)
-_DEM_BYTE = 206                        # with state: where MPCA_DEMAND's payload starts in the bytes
-_DEM_AT = (31, 51)   # without, with state: MPCA_DEMAND's stamp, then y_des[3], preview[30], flags, n, mask
-_FLOAT_AT = {_WITH_STATE: (222, 28, 141, 173), _WITHOUT_STATE: (141, 28, None, None)}   # bytes: y_des, G, pos, rate
+_STRUCT_ITEM = re.compile(r"(\d*)([a-zA-Z?])")
+
+
+def field_positions(ids: tuple) -> dict:
+    """Where each field of the messages ``ids`` sits when their full payloads are joined in this order and
+    unpacked with one struct (the generated layouts, one after the other): ``{(msg_id, name): (index of its
+    first value in the tuple, its byte offset)}``."""
+    positions, index, offset = {}, 0, 0
+    for msg_id in ids:
+        cls = mav.mavlink_map[msg_id]
+        items = _STRUCT_ITEM.findall(cls.unpacker.format[1:])   # one per field, in wire order
+        for name, (count, code) in zip(cls.ordered_fieldnames, items, strict=True):
+            positions[msg_id, name] = (index, offset)
+            index += 1 if code == "s" else int(count or 1)     # a char array is one value
+            offset += struct.calcsize(f"<{count}{code}")
+    return positions
+
+
+_AT = {ids: field_positions(ids) for ids in (_WITH_STATE, _WITHOUT_STATE)}
+_WITH, _WITHOUT = _AT[_WITH_STATE], _AT[_WITHOUT_STATE]
+_THETA, _G, _EFF_COUNT = (_WITH[_EFF, name][0] for name in ("theta", "effectiveness", "surface_count"))
+_ACT_AT, _POS, _RATE, _ACT_COUNT = (_WITH[_ACT, name][0] for name in ("time_usec", "position", "rate",
+                                                                       "surface_count"))
+_DEM_BYTE = _WITH[_DEM, "time_usec"][1]   # with state: where MPCA_DEMAND's payload starts in the bytes
+_DEM_AT = (_WITHOUT[_DEM, "time_usec"][0], _WITH[_DEM, "time_usec"][0])   # without, with state: its stamp
+# MPCA_DEMAND's fields after its stamp (time_usec, run_id, sequence), counted from the stamp
+_DEM_PREVIEW, _DEM_FLAGS, _DEM_N, _DEM_MASK = (_WITH[_DEM, name][0] - _DEM_AT[1]
+                                               for name in ("preview", "flags", "preview_count", "failure_mask"))
+_FLOAT_AT = {ids: tuple(at[key][1] if key in at else None for key in
+                        ((_DEM, "y_des"), (_EFF, "effectiveness"), (_DEM, "preview"), (_ACT, "position"),
+                         (_ACT, "rate")))
+             for ids, at in _AT.items()}   # bytes: y_des, G, preview, position, rate
 _READERS: dict = {}
 
 
@@ -401,11 +429,11 @@ def _bundle_reader(ids: tuple, m: int, n: int):
     (``operator.itemgetter``: one C call each); made once per (bundle, m, n)."""
     key = (ids, m, n)
     if key not in _READERS:
-        dem = _DEM_AT[ids == _WITH_STATE]
-        y_at, g_at, pos_at, rate_at = _FLOAT_AT[ids]
+        preview = _DEM_AT[ids == _WITH_STATE] + _DEM_PREVIEW
+        y_at, g_at, preview_at, pos_at, rate_at = _FLOAT_AT[ids]
         padding = [_G + row * MAX_SURFACES + col for row in range(AXES) for col in range(m, MAX_SURFACES)]
-        padding += range(dem + 6 + AXES * n, dem + 6 + AXES * MAX_PREVIEW_STEPS)
-        spans = [(y_at, AXES), (g_at, AXES * MAX_SURFACES), (y_at + 4 * AXES, AXES * n)]
+        padding += range(preview + AXES * n, preview + AXES * MAX_PREVIEW_STEPS)
+        spans = [(y_at, AXES), (g_at, AXES * MAX_SURFACES), (preview_at, AXES * n)]
         if pos_at is not None:
             padding += [*range(_POS + m, _POS + MAX_SURFACES), *range(_RATE + m, _RATE + MAX_SURFACES)]
             spans += [(pos_at, m), (rate_at, m)]
@@ -436,9 +464,10 @@ def _valid_bundle(data: bytes, m: int) -> DemandPacket | None:
     v = _BUNDLE_STRUCTS[ids].unpack(payload)
     with_state = ids == _WITH_STATE
     dem = _DEM_AT[with_state]
-    stamp, flags, n, mask = v[:3], v[dem + 36], v[dem + 37], v[dem + 38]
-    if (v[30] != m or v[dem:dem + 3] != stamp or n > MAX_PREVIEW_STEPS or mask >> m or flags & ~_DEMAND_FLAGS_ALL
-            or bool(flags & _HAS_STATE) is not with_state or with_state and (v[50] != m or v[31:34] != stamp)):
+    stamp, flags, n, mask = v[:3], v[dem + _DEM_FLAGS], v[dem + _DEM_N], v[dem + _DEM_MASK]
+    if (v[_EFF_COUNT] != m or v[dem:dem + 3] != stamp or n > MAX_PREVIEW_STEPS or mask >> m
+            or flags & ~_DEMAND_FLAGS_ALL or bool(flags & _HAS_STATE) is not with_state
+            or with_state and (v[_ACT_COUNT] != m or v[_ACT_AT:_ACT_AT + 3] != stamp)):
         return None
     padding, float32 = _bundle_reader(ids, m, n)
     # float32 values and integers < 2**64 sum to at most ~1e41 in float64: the sum is finite exactly when every
@@ -606,6 +635,11 @@ def encode_commands_fields(time_usec: int, run_id: int, sequence: int, command_r
 
 _SURFACE_COMMANDS = mav.MAVLINK_MSG_ID_MPCA_SURFACE_COMMANDS
 _COMMANDS = mav.mavlink_map[_SURFACE_COMMANDS].unpacker
+_CMD = {name: at for (_, name), at in field_positions((_SURFACE_COMMANDS,)).items()}   # (tuple index, byte)
+_CMD_COMMAND, _CMD_UNALLOCATED, _CMD_TIME, _CMD_FLAGS, _CMD_ITERATIONS, _CMD_COUNT, _CMD_SATURATION, _CMD_METHOD = (
+    _CMD[name][0] for name in ("command", "unallocated", "compute_time_us", "status_flags", "iterations",
+                               "surface_count", "saturation", "method"))
+_CMD_FLOATS_BYTE = _CMD["command"][1]   # command[8], then unallocated[3]
 _NO_BITS = (0,) * MAX_SURFACES
 _METHOD_VALUES = frozenset(int(method) for method in Method)
 
@@ -648,14 +682,16 @@ def _valid_commands(payload: bytes, m: int | None) -> CommandsReport | None:
     :func:`_commands`, else None (and :func:`_commands` gives the verdict): its fast path, on one ``struct``
     unpack, with the enums looked up rather than constructed."""
     v = _COMMANDS.unpack_from(payload)
-    count, flags, method = v[17], v[15], _METHODS.get(v[26])
+    count, flags, method = v[_CMD_COUNT], v[_CMD_FLAGS], _METHODS.get(v[_CMD_METHOD])
+    bits = v[_CMD_SATURATION:_CMD_SATURATION + MAX_SURFACES]
     if (not 1 <= count <= MAX_SURFACES or m is not None and (type(m) is not int or m != count) or method is None
-            or flags & ~_STATUS_FLAGS_ALL or any(v[3 + count:11]) or any(v[18 + count:26]) or max(v[18:26]) > 15
-            or not math.isfinite(sum(v[3:14]))):   # float32 values: their sum is finite exactly when each is
-        return None
-    floats = np.frombuffer(payload, "<f4", 11, 16).astype(np.float64)   # command[8], unallocated[3]
-    return CommandsReport(v[0], v[1], v[2], floats[:count], floats[MAX_SURFACES:], np.array(v[18:18 + count], np.uint8),
-                          method, _STATUS_FLAG_VALUES[flags], v[16], v[14])
+            or flags & ~_STATUS_FLAGS_ALL or any(v[_CMD_COMMAND + count:_CMD_UNALLOCATED]) or any(bits[count:])
+            or max(bits) > 15
+            or not math.isfinite(sum(v[_CMD_COMMAND:_CMD_UNALLOCATED + AXES]))):   # float32 values: their sum is
+        return None                                                                # finite exactly when each is
+    floats = np.frombuffer(payload, "<f4", MAX_SURFACES + AXES, _CMD_FLOATS_BYTE).astype(np.float64)
+    return CommandsReport(v[0], v[1], v[2], floats[:count], floats[MAX_SURFACES:], np.array(bits[:count], np.uint8),
+                          method, _STATUS_FLAG_VALUES[flags], v[_CMD_ITERATIONS], v[_CMD_TIME])
 
 
 _METHODS = {int(method): method for method in Method}
