@@ -349,3 +349,33 @@ def test_fuzz_10000_packets_raise_only_wire_errors():
                 accepted_corruptions.append((how, bytes(packet)))
     assert not accepted_corruptions, accepted_corruptions[:3]  # no cut or flipped demand bundle gets through
     assert {RejectCause.BAD_CRC, RejectCause.UNKNOWN_ID, RejectCause.INCOMPLETE, RejectCause.OTHER} <= causes
+
+
+
+STRUCT_CODES = {"uint8_t": "B", "int8_t": "b", "uint16_t": "H", "int16_t": "h", "uint32_t": "I", "int32_t": "i",
+                "uint64_t": "Q", "int64_t": "q", "float": "f", "double": "d"}
+
+
+@pytest.mark.parametrize("msg_id", sorted(i for i in mav.mavlink_map if 53000 <= i <= 53009))
+def test_field_positions_find_every_field_where_pymavlink_packs_it(msg_id):
+    """Each field of the dialect's own messages, given distinct values and packed by pymavlink, is read back at
+    the tuple index and at the byte offset that field_positions gives (the one-struct readers rely on both)."""
+    cls = mav.mavlink_map[msg_id]
+    counts = dict(zip(cls.ordered_fieldnames, cls.array_lengths))   # array_lengths are in the wire order
+    fields = [(name, kind, counts[name]) for name, kind in zip(cls.fieldnames, cls.fieldtypes)]
+    values, counter = {}, 1
+    for name, kind, count in fields:
+        distinct = [float(counter + k) if kind in ("float", "double") else (counter + k) % 100 + 1
+                    for k in range(max(count, 1))]
+        values[name] = distinct if count else distinct[0]
+        counter += max(count, 1)
+    payload = cls(*values.values()).pack(mav.MAVLink(None, srcSystem=1, srcComponent=1))[10:-2]   # header, CRC
+    payload += bytes(cls.unpacker.size - len(payload))                                           # trimmed zeros
+    unpacked = cls.unpacker.unpack(payload)
+    positions = wire.field_positions((msg_id,))
+    assert len(positions) == len(cls.fieldnames)
+    for name, kind, count in fields:
+        index, offset = positions[msg_id, name]
+        expected = values[name] if count else [values[name]]
+        assert list(unpacked[index:index + len(expected)]) == expected
+        assert list(struct.unpack_from(f"<{len(expected)}{STRUCT_CODES[kind]}", payload, offset)) == expected
