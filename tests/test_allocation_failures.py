@@ -178,3 +178,25 @@ def test_failure_for_an_unknown_surface_is_refused():
         allocator.set_failure(Failure(1, FailureKind.LOSS, loss_fraction=1.5))
     with pytest.raises(ValueError, match="not finite"):
         allocator.set_failure(Failure(1, FailureKind.LOCKED, position_rad=float("nan")))
+
+
+def test_mpca_keeps_the_failed_limits_between_steps_exactly_as_apply_failures_gives_them():
+    """MPCA keeps the limits and G's column factors while the failures stay the same (none floating): every step
+    still gets exactly apply_failures' G and limits, through a sequence of failure changes, and a G array the
+    caller changes afterwards does not change the one MPCA used."""
+    from mpca.service.allocation.mpca import MPCA
+    mpca = MPCA(VEHICLE)
+    changes = {3: Failure(1, FailureKind.LOSS, loss_fraction=0.25), 6: Failure(2, FailureKind.LOCKED,
+               position_rad=math.radians(-1.5)), 9: Failure(4, FailureKind.FLOATING), 12: Failure(4, FailureKind.NONE),
+               14: Failure(1, FailureKind.NONE), 16: Failure(2, FailureKind.NONE)}
+    rng = np.random.default_rng(3)
+    for k in range(18):
+        if k in changes:
+            mpca.set_failure(changes[k])
+        g, position = G * (1.0 + 0.01 * k), rng.uniform(LO, HI)
+        got = mpca._failed_model(g, position)
+        expected = apply_failures(g, LO, HI, mpca.state.failures, position)
+        for mine, theirs in zip(got, expected):
+            assert np.array_equal(mine, theirs)
+        g *= 2.0   # the caller reuses its array
+        assert np.array_equal(got[0], expected[0])

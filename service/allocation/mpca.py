@@ -86,6 +86,7 @@ class MPCA:
         self.target_solver, self.tracking_solver = self._make_solver(), self._make_tracking_solver()
         self._solvers_set_up = False
         self._configured = self._time_limit = self._refresh_due = None   # _refresh_due: (G, lower, upper)
+        self._limits_for = None   # (failures, G's column factors or None, lower, upper): see _failed_model
         self._unsent_matrices = {"target": True, "tracking": True}  # matrices written since each back end solved
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
@@ -132,6 +133,25 @@ class MPCA:
         validate_failure(failure, self.vehicle.m)
         self.state = replace(self.state, failures=self.state.failures.with_failure(failure))
 
+    def _failed_model(self, effectiveness: np.ndarray, position: np.ndarray):
+        """(G, lower, upper) under the failures in force (``apply_failures``). While the failures stay the same
+        object and none floats (a floating surface's band follows its position), the limits are the same arrays
+        as at the last step and G's column factors are kept: one product instead of the loop, and
+        :meth:`_configure` then sees unchanged limits by identity."""
+        failures, kept = self.state.failures, self._limits_for
+        if kept is not None and kept[0] is failures:
+            factors, lower, upper = kept[1:]
+            return np.array(effectiveness, dtype=float) if factors is None else effectiveness * factors, lower, upper
+        v = self.vehicle
+        g, lower, upper = apply_failures(effectiveness, v.lower_rad, v.upper_rad, failures, position)
+        if all(f.kind != FailureKind.FLOATING for f in failures.failures):
+            factors = np.ones(v.m)
+            for f in failures.failures:
+                if f.kind == FailureKind.LOSS:
+                    factors[f.surface] = 1.0 - f.loss_fraction
+            self._limits_for = (failures, None if (factors == 1.0).all() else factors, lower, upper)
+        return g, lower, upper
+
     def _configure(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
         """Bring the QP matrices up to date for this step. New limits or failures (or the first step) are written
         now, with this G. A G that has moved by more than the refresh change is only noted: this step keeps the
@@ -139,8 +159,9 @@ class MPCA:
         :meth:`prepare` once the answer is out, or at the start of the next step if nothing called it; either
         way the next step sees the same matrices, so the numbers do not depend on the shell."""
         c = self._configured
-        if c is None or c["failures"] != self.state.failures or (c["lower"] != lower).any() \
-                or (c["upper"] != upper).any():
+        if c is None or not (c["failures"] is self.state.failures and c["lower"] is lower and c["upper"] is upper) \
+                and (c["failures"] != self.state.failures or (c["lower"] != lower).any()
+                     or (c["upper"] != upper).any()):
             self._write_matrices(g, lower, upper)
             return
         if self._refresh_due is not None:
@@ -183,7 +204,7 @@ class MPCA:
         v, model, N = self.vehicle, self.model, self.settings.horizon
         x_k = demand.actuator_state if demand.actuator_state is not None else self.state.state_estimate
         failures = self.state.failures
-        g_now, lower, upper = apply_failures(demand.effectiveness, v.lower_rad, v.upper_rad, failures, x_k[:v.m])
+        g_now, lower, upper = self._failed_model(demand.effectiveness, x_k[:v.m])
         self._configure(g_now, lower, upper)
         c = self._configured
         x_r0 = self._reference_start(x_k, c["x_lower"], c["x_upper"])
