@@ -40,7 +40,7 @@ _SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}   # syscall numbers
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The three options, as both CLIs offer them."""
+    """The four options, as both CLIs offer them."""
     group = parser.add_argument_group("real-time deployment")
     group.add_argument("--sched-slice-us", type=int, metavar="US", default=SCHED_SLICE_US,
                        help="time slice asked of the fair scheduler, 100..100000 us, so that a waking thread is "
@@ -102,7 +102,9 @@ def apply(args) -> list[str]:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     warnings = []
     if args.sched_slice_us:   # before SCHED_FIFO: it sets the policy back to SCHED_OTHER
-        warnings += filter(None, [request_slice(args.sched_slice_us)])
+        warning = request_slice(args.sched_slice_us)
+        if warning is not None:
+            warnings.append(warning)
     if args.cpu is not None:
         cpus = parse_cpus(args.cpu)
         try:

@@ -20,9 +20,10 @@ control, ...) is the base of a session's configuration. Precedence, highest firs
 **Low-latency transport** (:data:`LOW_LATENCY`): Zenoh writes each message to the link on the thread that puts
 it, instead of handing it to a transmission task, so every hop of a step wakes one thread fewer (measured with
 ``tools/bench_loop.py``: idle lockstep p50 1.23-1.55 → 0.83-1.16 ms). It carries no per-message priority (QoS
-off) and no fragmentation, so a message must fit one batch (64 KiB; this project's are under 4 KiB). A peer on
-Zenoh's standard transport still connects: the two agree on the standard one. A file that sets
-``transport: { unicast: { lowlatency: false } }`` keeps the standard transport (priorities, fragmentation).
+off) and no fragmentation, so a message must fit one batch (64 KiB; this project's largest, the config reply, is
+under 2 KiB). A peer on Zenoh's standard transport still connects: the two agree on the standard one. A file
+that sets ``transport: { unicast: { lowlatency: false } }`` keeps the standard transport (priorities,
+fragmentation).
 """
 from __future__ import annotations
 

@@ -158,10 +158,10 @@ class MPCA:
         matrices it has (the drift correction covers the difference) and the refresh is written by
         :meth:`prepare` once the answer is out, or at the start of the next step if nothing called it; either
         way the next step sees the same matrices, so the numbers do not depend on the shell."""
-        c = self._configured
-        if c is None or not (c["failures"] is self.state.failures and c["lower"] is lower and c["upper"] is upper) \
-                and (c["failures"] != self.state.failures or (c["lower"] != lower).any()
-                     or (c["upper"] != upper).any()):
+        c, failures = self._configured, self.state.failures
+        unchanged = c is not None and c["failures"] is failures and c["lower"] is lower and c["upper"] is upper
+        if not unchanged and (c is None or c["failures"] != failures or (c["lower"] != lower).any()
+                              or (c["upper"] != upper).any()):
             self._write_matrices(g, lower, upper)
             return
         if self._refresh_due is not None:
