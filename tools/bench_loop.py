@@ -111,6 +111,8 @@ def fly(session, scenario, vehicle, clock: str, duration_s: float) -> dict:
     try:
         if not link.wait_for_allocator(15.0):
             raise SystemExit("bench_loop: the allocator did not come up")
+        if not link.wait_until_free(5.0):   # as mpca-sim does: the last flight's run may still own the id
+            raise SystemExit(f"bench_loop: run {link.busy_with()} still owns the vehicle id")
         result = run(scenario, link, vehicle=vehicle, duration_s=duration_s)
         s = link.stats
         timing = next((json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.timing("bench"), timeout=5.0)
