@@ -399,10 +399,10 @@ def field_positions(ids: tuple) -> dict:
     for msg_id in ids:
         cls = mav.mavlink_map[msg_id]
         items = _STRUCT_ITEM.findall(cls.unpacker.format[1:])   # one per field, in wire order
-        for name, (count, code) in zip(cls.ordered_fieldnames, items, strict=True):
+        for name, values, item in zip(cls.ordered_fieldnames, cls.lengths, items, strict=True):
             positions[msg_id, name] = (index, offset)
-            index += 1 if code == "s" else int(count or 1)     # a char array is one value
-            offset += struct.calcsize(f"<{count}{code}")
+            index += values                                       # values in the tuple (a char array: 1)
+            offset += struct.calcsize("<" + "".join(item))
     return positions
 
 

@@ -20,8 +20,9 @@ control, ...) is the base of a session's configuration. Precedence, highest firs
 **Low-latency transport** (:data:`LOW_LATENCY`): Zenoh writes each message to the link on the thread that puts
 it, instead of handing it to a transmission task, so every hop of a step wakes one thread fewer (measured with
 ``tools/bench_loop.py``: idle lockstep p50 1.23-1.55 → 0.83-1.16 ms). It carries no per-message priority (QoS
-off) and no fragmentation, so a message must fit one batch (64 KiB; this project's largest, the config reply, is
-under 2 KiB). A peer on Zenoh's standard transport still connects: the two agree on the standard one. A file
+off) and no fragmentation: a sample must fit one batch, and a larger one is dropped without an error (48 000 bytes
+arrived between two low-latency peers here, 50 000 did not; this project's largest, the config reply, is under
+2 KiB). A peer on Zenoh's standard transport still connects: the two agree on the standard one. A file
 that sets ``transport: { unicast: { lowlatency: false } }`` keeps the standard transport (priorities,
 fragmentation).
 """

@@ -34,8 +34,8 @@ print(json.dumps({"warnings": warnings, "threads": threads, "late": late.native_
 
 
 def threads_after(slice_us: int, before_us: int = 0) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, str(before_us), str(slice_us)], capture_output=True, text=True, timeout=60,
-                         check=True, cwd=Path(__file__).resolve().parent.parent)
+    out = subprocess.run([sys.executable, "-c", CHILD, str(before_us), str(slice_us)], capture_output=True,
+                         text=True, timeout=60, check=True, cwd=Path(__file__).resolve().parent.parent)
     return json.loads(out.stdout)
 
 

@@ -351,7 +351,6 @@ def test_fuzz_10000_packets_raise_only_wire_errors():
     assert {RejectCause.BAD_CRC, RejectCause.UNKNOWN_ID, RejectCause.INCOMPLETE, RejectCause.OTHER} <= causes
 
 
-
 STRUCT_CODES = {"uint8_t": "B", "int8_t": "b", "uint16_t": "H", "int16_t": "h", "uint32_t": "I", "int32_t": "i",
                 "uint64_t": "Q", "int64_t": "q", "float": "f", "double": "d"}
 

@@ -67,7 +67,7 @@ class PairedLinks:
 
     def __init__(self, wire, alone):
         self.wire, self.alone = wire, alone
-        self.wire_s, self.alone_s, self.difference_s = [], [], []
+        self.wire_s, self.alone_s = [], []
 
     @staticmethod
     def _timed(link, demand):
@@ -84,7 +84,6 @@ class PairedLinks:
             wire_s, result = self._timed(self.wire, demand)
         self.wire_s.append(wire_s)
         self.alone_s.append(alone_s)
-        self.difference_s.append(wire_s - alone_s)
         return result
 
     def set_failure(self, failure):
@@ -208,7 +207,7 @@ def main(argv=None) -> int:
     paired = PairedLinks(WireLink(vehicle), Allocator(vehicle, "mpca"))
     run(scenario, paired, vehicle=vehicle, duration_s=args.lockstep_duration)
     report["inprocess_wire_step"], report["allocator_step"] = percentiles(paired.wire_s), percentiles(paired.alone_s)
-    report["wire_overhead_p50_ms"] = float(np.median(paired.difference_s)) * 1e3
+    report["wire_overhead_p50_ms"] = float(np.median(np.subtract(paired.wire_s, paired.alone_s))) * 1e3
     print_report(report)
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))

@@ -86,7 +86,7 @@ class MPCA:
         self.target_solver, self.tracking_solver = self._make_solver(), self._make_tracking_solver()
         self._solvers_set_up = False
         self._configured = self._time_limit = self._refresh_due = None   # _refresh_due: (G, lower, upper)
-        self._limits_for = None   # (failures, G's column factors or None, lower, upper): see _failed_model
+        self._limits_for = None   # (failures, G's column factors, lower, upper): see _failed_model
         self._unsent_matrices = {"target": True, "tracking": True}  # matrices written since each back end solved
         m = self.vehicle.m
         x = np.concatenate([self.vehicle.preferred_rad, np.zeros(m)]) if actuator_state is None else actuator_state
@@ -134,23 +134,18 @@ class MPCA:
         self.state = replace(self.state, failures=self.state.failures.with_failure(failure))
 
     def _failed_model(self, effectiveness: np.ndarray, position: np.ndarray):
-        """(G, lower, upper) under the failures in force (``apply_failures``). While the failures stay the same
-        object and none floats (a floating surface's band follows its position), the limits are the same arrays
-        as at the last step and G's column factors are kept: one product instead of the loop, and
+        """(G, lower, upper) under the failures in force (``apply_failures``). Its column factors and limits are
+        ``apply_failures`` of a G of ones; while the failures stay the same object and none floats (a floating
+        surface's band follows its position) they are kept from the last step: one product per step, and
         :meth:`_configure` then sees unchanged limits by identity."""
         failures, kept = self.state.failures, self._limits_for
-        if kept is not None and kept[0] is failures:
-            factors, lower, upper = kept[1:]
-            return np.array(effectiveness, dtype=float) if factors is None else effectiveness * factors, lower, upper
-        v = self.vehicle
-        g, lower, upper = apply_failures(effectiveness, v.lower_rad, v.upper_rad, failures, position)
-        if all(f.kind != FailureKind.FLOATING for f in failures.failures):
-            factors = np.ones(v.m)
-            for f in failures.failures:
-                if f.kind == FailureKind.LOSS:
-                    factors[f.surface] = 1.0 - f.loss_fraction
-            self._limits_for = (failures, None if (factors == 1.0).all() else factors, lower, upper)
-        return g, lower, upper
+        if kept is None or kept[0] is not failures:
+            v = self.vehicle
+            factors, lower, upper = apply_failures(np.ones((1, v.m)), v.lower_rad, v.upper_rad, failures, position)
+            kept = (failures, factors[0], lower, upper)
+            if all(f.kind != FailureKind.FLOATING for f in failures.failures):
+                self._limits_for = kept
+        return effectiveness * kept[1], kept[2], kept[3]
 
     def _configure(self, g: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
         """Bring the QP matrices up to date for this step. New limits or failures (or the first step) are written
