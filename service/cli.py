@@ -10,6 +10,7 @@ import threading
 import time
 from dataclasses import replace
 
+from mpca.schemas.contract import SAMPLE_PERIOD_S
 from mpca.schemas.vehicle import DEFAULT_VEHICLE, VehicleFileError, load_vehicle
 
 from . import realtime
@@ -18,6 +19,7 @@ from .allocator import METHOD_LABELS
 from .daemon import AllocatorDaemon, config_document
 from .mavlink_endpoint import MavlinkEndpoint, load_key
 from .monitor import FallbackChain, StepMonitor
+from .rehearsal import REHEARSAL_LEAD_S
 from .zenoh_session import DEFAULT_ENDPOINT, MODES, open_session
 from .zenoh_transport import ZenohTransport
 
@@ -66,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "eq. 21-22); the target QP always runs on OSQP (default: %(default)s)")
     p.add_argument("--budget-ms", type=float, default=20.0,
                    help="step budget from a demand's arrival to its command, ms (default: %(default)s)")
+    p.add_argument("--rehearse-ms", type=float, default=REHEARSAL_LEAD_S * 1e3, metavar="MS",
+                   help="rehearse each real-time step on a shadow chain this long before the next demand is due, "
+                        "so that it finds its code and data in the caches (one more step of CPU per period; "
+                        "never in lockstep); 0: off (default: %(default)s)")
     p.add_argument("--actuators", metavar="ZETA,W,T,B", default=None,
                    help="override the vehicle file's actuators: damping ζ for all, natural frequencies in rad/s "
                         "for wing, tail and body surfaces (the paper's tables), e.g. 0.7,12,8,5")
@@ -151,6 +157,9 @@ def _transports(args, vehicle, chain, cleanup: contextlib.ExitStack) -> list:
 def _daemon(args, cleanup: contextlib.ExitStack) -> tuple[AllocatorDaemon, list]:
     if not args.budget_ms > 0:
         raise UsageError(f"--budget-ms {args.budget_ms}: must be > 0")
+    if not 0 <= args.rehearse_ms < 1e3 * SAMPLE_PERIOD_S:
+        raise UsageError(f"--rehearse-ms {args.rehearse_ms}: expected 0 (off) up to the period, "
+                         f"{1e3 * SAMPLE_PERIOD_S:g} ms")
     vehicle = _vehicle(args)
     monitor = StepMonitor(vehicle, lambda: _chain(args, vehicle), budget_s=args.budget_ms / 1e3)
     transports = _transports(args, vehicle, monitor.chain, cleanup)
@@ -161,7 +170,8 @@ def _daemon(args, cleanup: contextlib.ExitStack) -> tuple[AllocatorDaemon, list]
             telemetry = DaemonTelemetry(args.rerun)
         except ValueError as err:
             raise UsageError(str(err)) from None
-    return AllocatorDaemon(monitor, telemetry=telemetry), transports
+    return AllocatorDaemon(monitor, telemetry=telemetry,
+                           rehearsal_lead_s=args.rehearse_ms / 1e3 if args.rehearse_ms else None), transports
 
 
 def main(argv=None) -> int:

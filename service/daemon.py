@@ -4,7 +4,8 @@ of transports (``zenoh_transport``, ``mavlink_endpoint``).
 A transport's receiving thread runs the step itself (:meth:`AllocatorDaemon.serve_demand`) under one lock that also
 orders failure reports and commands; a watchdog thread publishes the status to every transport at 5 Hz and, when
 the active run's demands stop for 5 periods, holds the last command and publishes it flagged STALE each period
-(the percentiles of the recent steps it reports are taken outside the step lock).
+(the percentiles of the recent steps it reports are taken outside the step lock). A rehearsal thread
+(``rehearsal``) runs each real-time step once more on a shadow chain shortly before the next demand is due.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from mpca.schemas.contract import SAMPLE_PERIOD_S
 
 from .monitor import STALE_PERIODS, StepMonitor
 from .packets import PacketServer
+from .rehearsal import REHEARSAL_LEAD_S, Rehearsal
 
 log = logging.getLogger("mpca.allocator")
 
@@ -46,11 +48,17 @@ class AllocatorDaemon:
     so that garbage in reference cycles that outlived a young pass is still reclaimed.
     """
 
-    def __init__(self, monitor: StepMonitor, period_s: float = SAMPLE_PERIOD_S, telemetry=None):
+    def __init__(self, monitor: StepMonitor, period_s: float = SAMPLE_PERIOD_S, telemetry=None,
+                 rehearsal_lead_s: float | None = REHEARSAL_LEAD_S):
+        """``rehearsal_lead_s``: rehearse each real-time step this long before the next demand is due
+        (``rehearsal``); None: never."""
         self.monitor, self.period_s, self.telemetry = monitor, period_s, telemetry
         self.server = PacketServer(monitor)
         self.transports: list = []
         self._lock = threading.Lock()
+        self._waiting = False   # a demand waits for the step lock: a rehearsal holding it gives way
+        self.rehearsal = None if rehearsal_lead_s is None else Rehearsal(
+            monitor, self._lock, lambda: self._waiting, rehearsal_lead_s, period_s)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._steps_since_gc = self._collections = 0
@@ -61,7 +69,9 @@ class AllocatorDaemon:
     def serve_demand(self, data: bytes, arrival_s: float, reply) -> None:
         """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
         is rejected), timing each stage."""
+        self._waiting = True
         with self._lock:
+            self._waiting = False
             server = self.server
             outcome = server.demand(data, arrival_s)
             if outcome is not None:   # only the run that owns the vehicle id keeps it from going stale
@@ -71,6 +81,8 @@ class AllocatorDaemon:
                 encoded = time.perf_counter()
                 reply(outcome, packet)
                 server.stages.add(arrival_s, server.decoded_s, answered, encoded, time.perf_counter())
+                if self.rehearsal is not None and not server.last_packet.lockstep:
+                    self.rehearsal.noted(data, outcome.run_id, outcome.sequence, arrival_s)
             self._after_step(outcome)
 
     def run(self, call):
@@ -95,13 +107,18 @@ class AllocatorDaemon:
     def timing(self) -> dict:
         """The recent steps' stage percentiles (µs) and the monitor's compute percentiles: the timing query."""
         p50, p99 = self.monitor.compute_percentiles_us()
-        return self.server.stages.summary() | {"compute_p50_us": p50, "compute_p99_us": p99}
+        timing = self.server.stages.summary() | {"compute_p50_us": p50, "compute_p99_us": p99}
+        if self.rehearsal is not None:
+            timing["rehearsals"] = self.rehearsal.counts()
+        return timing
 
     # -- life cycle -----------------------------------------------------------------------------------
     def start(self, transports) -> None:
         """Warm up, freeze the collector, start the watchdog, then the transports (each announces itself)."""
         self.monitor.warm_up()
         self.monitor.make_spare()    # the second run's chain, ready before the first demand
+        if self.rehearsal is not None:
+            self.rehearsal.start()
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -117,6 +134,8 @@ class AllocatorDaemon:
     def stop(self) -> None:
         """Stop the watchdog, then the transports (nothing publishes on a closed one), under the step lock."""
         self._stop.set()
+        if self.rehearsal is not None:
+            self.rehearsal.stop()
         for thread in self._threads:
             thread.join(timeout=2.0)
         with self._lock:

@@ -86,14 +86,30 @@ def request_slice(slice_us: int) -> str | None:
     if number is None:
         return f"--sched-slice-us {slice_us}: not supported on {platform.machine()}; the kernel's slice kept"
     libc = ctypes.CDLL(None, use_errno=True)
-    for tid in _threads():
+
+    def ask(tid: int) -> None:
         nice = os.getpriority(os.PRIO_PROCESS, tid)
         # struct sched_attr (version 0, 48 bytes): size, policy, flags, nice, priority, runtime, deadline, period
         attr = ctypes.create_string_buffer(struct.pack("IIQiIQQQ", 48, os.SCHED_OTHER, 0, nice, 0, slice_us * 1000,
                                                        0, 0))
         if libc.syscall(number, tid, attr, 0) != 0:
-            return f"--sched-slice-us {slice_us}: not applied ({os.strerror(ctypes.get_errno())})"
+            errno = ctypes.get_errno()
+            raise OSError(errno, os.strerror(errno))
+
+    try:
+        _each_thread(ask)
+    except OSError as err:
+        return f"--sched-slice-us {slice_us}: not applied ({err.strerror})"
     return None
+
+
+def _each_thread(action) -> None:
+    """``action(tid)`` for every thread of this process; one that has ended meanwhile is skipped (ESRCH)."""
+    for tid in _threads():
+        try:
+            action(tid)
+        except ProcessLookupError:
+            continue
 
 
 def apply(args) -> list[str]:
@@ -108,16 +124,14 @@ def apply(args) -> list[str]:
     if args.cpu is not None:
         cpus = parse_cpus(args.cpu)
         try:
-            for tid in _threads():
-                os.sched_setaffinity(tid, cpus)
+            _each_thread(lambda tid: os.sched_setaffinity(tid, cpus))
         except OSError as err:
             warnings.append(f"--cpu {args.cpu}: not applied ({err.strerror or err})")
     if args.rt_priority is not None:
         if not 1 <= args.rt_priority <= 99:
             raise ValueError(f"--rt-priority {args.rt_priority}: expected 1..99")
         try:
-            for tid in _threads():
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(args.rt_priority))
+            _each_thread(lambda tid: os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(args.rt_priority)))
         except (OSError, AttributeError) as err:
             warnings.append(f"--rt-priority {args.rt_priority}: SCHED_FIFO not permitted here "
                             f"({getattr(err, 'strerror', None) or err}); running at normal priority")

@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 from mpca.schemas import keys  # noqa: E402
 from mpca.service import realtime  # noqa: E402
 from mpca.service.allocator import Allocator  # noqa: E402
+from mpca.service.rehearsal import REHEARSAL_LEAD_S  # noqa: E402
 from mpca.service.zenoh_session import open_session  # noqa: E402
 from mpca.sim_client.loop import run, scenario_vehicle  # noqa: E402
 from mpca.sim_client.scenarios import get_scenario  # noqa: E402
@@ -94,7 +95,7 @@ class PairedLinks:
 def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[str]:
     command = [sys.executable, "-m", "mpca.service.cli", "--listen", endpoint, "--id", "bench", "--actuators",
                actuators, "--log-level", "WARNING"]
-    command += ["--sched-slice-us", str(args.sched_slice_us)]
+    command += ["--sched-slice-us", str(args.sched_slice_us), "--rehearse-ms", str(args.rehearse_ms)]
     if rt_priority is not None:
         command += ["--rt-priority", str(rt_priority)]
     if args.cpu is not None:
@@ -189,6 +190,8 @@ def main(argv=None) -> int:
                         help="SCHED_FIFO priority of the allocator and the simulator (default: none)")
     parser.add_argument("--sched-slice-us", type=int, default=realtime.SCHED_SLICE_US, metavar="US",
                         help="fair-scheduler slice of both, as their CLIs ask (0: no request; default: %(default)s)")
+    parser.add_argument("--rehearse-ms", type=float, default=REHEARSAL_LEAD_S * 1e3, metavar="MS",
+                        help="the allocator's rehearsal lead (0: off; default: %(default)s)")
     parser.add_argument("--cpu", default=None, metavar="LIST", help="CPU affinity of both (default: none)")
     parser.add_argument("--lock-memory", action="store_true", help="mlockall in both")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))

@@ -1,0 +1,148 @@
+"""Rehearsing the step before a real-time demand arrives (``docs/design.md`` §6).
+
+A real-time client sends a demand every period; between two, the allocator sleeps for ~18 ms, and on a shared
+machine (a virtual CPU that halts while idle, another tenant on the same core) the code and data of the step are
+evicted from the caches meanwhile: the first step after the pause runs 2-3× slower than the same step back to back.
+The daemon therefore runs the whole per-packet path once more shortly before the next demand is due: the last
+demand's bytes through a shadow :class:`~mpca.service.packets.PacketServer` (its own chain, the live failures),
+decoded, allocated and encoded, its answer thrown away. The live chain is never touched, so commands do not depend
+on rehearsals; a lockstep run is never rehearsed (its demands come back to back, the caches stay warm).
+
+:class:`ArrivalForecast` (pure) says when the next demand is due: a real-time client sends sequence k at
+t0 + k·period on its own clock, and the transit only ever adds delay, so the earliest recent arrival less its
+sequence's share gives t0. :class:`Rehearsal` is the thread that sleeps until ``lead_s`` before that time and
+rehearses under the step lock, giving way at once to a demand that is waiting for the lock.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+
+from mpca.schemas.contract import SAMPLE_PERIOD_S, Failure, FailureKind
+
+from .monitor import StepMonitor
+from .packets import PacketServer, RateLimitedLog
+
+REHEARSAL_LEAD_S = 0.002   # how long before the next demand is due the rehearsal starts (measured best, §6)
+FORECAST_KEEP = 50         # arrivals (1 s at 50 Hz) whose earliest gives the client's clock
+LATE_SLACK_S = 0.0005      # a rehearsal woken this much after its time is dropped (it would meet the demand)
+
+
+class ArrivalForecast:
+    """When the next demand of one real-time run is due, from its recent (sequence, arrival) pairs."""
+
+    def __init__(self, period_s: float = SAMPLE_PERIOD_S, keep: int = FORECAST_KEEP):
+        self.period_s = period_s
+        self._offsets: deque[float] = deque(maxlen=keep)   # arrival - sequence · period, one per demand
+        self.run_id: int | None = None
+        self.sequence: int | None = None
+
+    def add(self, run_id: int, sequence: int, arrival_s: float) -> None:
+        """A demand of ``run_id`` with ``sequence`` arrived at ``arrival_s``; another run, or a sequence that does
+        not go forward (a restarted client), starts the forecast afresh."""
+        if run_id != self.run_id or self.sequence is None or sequence <= self.sequence:
+            self._offsets.clear()
+            self.run_id = run_id
+        self.sequence = sequence
+        self._offsets.append(arrival_s - sequence * self.period_s)
+
+    def next_s(self) -> float | None:
+        """The earliest time the next sequence can arrive (the earliest recent offset: the client's clock plus
+        the least transit seen); None before any demand."""
+        if not self._offsets:
+            return None
+        return min(self._offsets) + (self.sequence + 1) * self.period_s
+
+
+class Rehearsal:
+    """The rehearsal thread of one daemon: :meth:`noted` after each answered real-time demand (under the step
+    lock), :meth:`start` / :meth:`stop` with the daemon."""
+
+    def __init__(self, monitor: StepMonitor, lock: threading.Lock, waiting, lead_s: float = REHEARSAL_LEAD_S,
+                 period_s: float = SAMPLE_PERIOD_S):
+        """``monitor``: the live one (its failures are mirrored); ``lock``: the step lock; ``waiting()``: whether
+        a demand is waiting for that lock (a rehearsal gives way between its stages)."""
+        self.live, self.lock, self.waiting, self.lead_s = monitor, lock, waiting, lead_s
+        self.shadow = PacketServer(monitor.shadow())
+        self.shadow.log = RateLimitedLog(_SILENT)   # its rejections are the live server's, already logged
+        self.forecast = ArrivalForecast(period_s)
+        self.rehearsed = self.dropped = 0
+        self._last: bytes | None = None
+        self._noted = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def counts(self) -> dict:
+        """The rehearsals run and those dropped (the demand came first, or too little time was left), and the
+        lead (the daemon's timing query)."""
+        return {"rehearsed": self.rehearsed, "dropped": self.dropped, "lead_ms": self.lead_s * 1e3}
+
+    def noted(self, data: bytes, run_id: int, sequence: int, arrival_s: float) -> None:
+        """A real-time demand was answered: forecast the next one and rehearse this one before it."""
+        self.forecast.add(run_id, sequence, arrival_s)
+        self._last = data
+        self._noted.set()
+
+    def start(self) -> None:
+        self.shadow.monitor.warm_up()
+        self.shadow.monitor.make_spare()
+        self._thread = threading.Thread(target=self._run, name="rehearsal", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._noted.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._noted.wait()
+            self._noted.clear()
+            with self.lock:   # what the forecast and the last demand are now, read together
+                due, data, sequence = self.forecast.next_s(), self._last, self.forecast.sequence
+            if due is None or data is None:
+                continue
+            delay = due - self.lead_s - time.perf_counter()
+            if delay <= 0:   # already too close to the next demand
+                self.dropped += 1
+                continue
+            time.sleep(delay)
+            if self._stop.is_set():
+                return
+            if self.forecast.sequence != sequence or time.perf_counter() > due - self.lead_s + LATE_SLACK_S:
+                self.dropped += 1   # the next demand came first, or this thread woke too late to finish before it
+                continue
+            self._rehearse(data)
+            if not self.shadow.monitor.has_spare:   # a new run took the shadow's spare: the next, outside the lock
+                self.shadow.monitor.make_spare()
+
+    def _rehearse(self, data: bytes) -> None:
+        """``data`` through the shadow server (decode, allocate, encode, the next step's preparation), with the
+        live failures; it stops between stages as soon as a demand waits for the lock."""
+        with self.lock:
+            self._mirror_failures()
+            if self.waiting():
+                self.dropped += 1
+                return
+            outcome = self.shadow.demand(data, time.perf_counter())
+            if outcome is not None and not self.waiting():
+                self.shadow.commands_packet(outcome)
+                if not self.waiting():
+                    self.shadow.monitor.prepare_next()
+            self.rehearsed += 1
+
+    def _mirror_failures(self) -> None:
+        live, shadow = self.live.failures, self.shadow.monitor.failures
+        if live == shadow:
+            return
+        for surface in set(live) | set(shadow):
+            if live.get(surface) != shadow.get(surface):
+                self.shadow.monitor.set_failure(live.get(surface, Failure(surface, FailureKind.NONE)))
+
+
+_SILENT = logging.getLogger("mpca.allocator.rehearsal")
+_SILENT.propagate = False
+_SILENT.addHandler(logging.NullHandler())

@@ -1,0 +1,124 @@
+"""The daemon's rehearsals: the next real-time demand forecast from the client's clock; a rehearsal runs on a shadow
+chain with the live failures and never changes a command; it gives way to a waiting demand; lockstep runs are never
+rehearsed."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from mpca.schemas import wire
+from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind
+from mpca.schemas.vehicle import load_vehicle
+from mpca.service import cli as daemon_cli
+from mpca.service.daemon import AllocatorDaemon
+from mpca.service.monitor import FallbackChain, StepMonitor
+from mpca.service.rehearsal import ArrivalForecast
+
+VEHICLE = load_vehicle()
+G = VEHICLE.effectiveness()
+LOCK = Failure(surface=2, kind=FailureKind.LOCKED, position_rad=np.radians(-1.5))
+
+
+def packets(n: int, lockstep: bool = False, run_id: int = 7):
+    rng = np.random.default_rng(5)
+    for k in range(n):
+        y = G @ np.radians([2, -1, 3, 0, 1, 5]) * np.sin(0.2 * k) + rng.normal(0, 0.01, 3)
+        demand = Demand(y_des=y, effectiveness=G, preview=np.tile(y, (10, 1)), sequence=k)
+        yield wire.encode_demand(demand, run_id=run_id, time_usec=20_000 * k, new_run=k == 0, lockstep=lockstep,
+                                 failure_mask=0 if k < 10 else 1 << LOCK.surface)
+
+
+def daemon(rehearse: bool) -> AllocatorDaemon:
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    monitor.warm_up()
+    result = AllocatorDaemon(monitor, rehearsal_lead_s=0.002 if rehearse else None)
+    if rehearse:
+        result.rehearsal.shadow.monitor.warm_up()
+    return result
+
+
+def serve(target: AllocatorDaemon, data: bytes) -> wire.CommandsReport:
+    answers = []
+    target.serve_demand(data, time.perf_counter(), lambda outcome, packet: answers.append(packet))
+    assert len(answers) == 1
+    return wire.decode_commands_packet(answers[0], VEHICLE.m)
+
+
+def test_the_forecast_is_the_clients_clock_plus_the_least_transit():
+    forecast = ArrivalForecast(SAMPLE_PERIOD_S, keep=50)
+    assert forecast.next_s() is None
+    rng = np.random.default_rng(1)
+    t0, transits = 100.0, 0.0003 + rng.exponential(0.0005, 80)
+    for k, transit in enumerate(transits):
+        if k != 40:   # one demand lost on the way
+            forecast.add(3, k, t0 + k * SAMPLE_PERIOD_S + transit)
+    kept = [transit for k, transit in enumerate(transits) if k != 40][-50:]
+    assert forecast.next_s() == pytest.approx(t0 + 80 * SAMPLE_PERIOD_S + min(kept), abs=1e-9)
+    forecast.add(4, 0, 200.0)                     # another run: its own clock
+    assert forecast.next_s() == pytest.approx(200.0 + SAMPLE_PERIOD_S)
+    forecast.add(4, 1, 200.5 + SAMPLE_PERIOD_S)   # late: the earlier arrival still sets the clock
+    assert forecast.next_s() == pytest.approx(200.0 + 2 * SAMPLE_PERIOD_S)
+    forecast.add(4, 0, 300.0)                     # the same run's numbering starts again: a restarted client
+    assert forecast.next_s() == pytest.approx(300.0 + SAMPLE_PERIOD_S)
+
+
+def test_rehearsals_run_on_a_shadow_with_the_live_failures_and_change_no_command():
+    """Lockstep demands (no solver time limit: the same numbers every time), each rehearsed by hand as the thread
+    rehearses a real-time one: the commands are those of a daemon without rehearsals, bit for bit."""
+    plain, rehearsed = daemon(False), daemon(True)
+    rehearsal = rehearsed.rehearsal
+    for k, data in enumerate(packets(30, lockstep=True)):
+        if k == 10:
+            for target in (plain, rehearsed):
+                target.server.failure(wire.encode_failure(LOCK, run_id=7, time_usec=0))
+        a, b = serve(plain, data), serve(rehearsed, data)
+        assert np.array_equal(a.command_rad, b.command_rad) and np.array_equal(a.unallocated, b.unallocated)
+        assert (a.method, a.status_flags, a.iterations) == (b.method, b.status_flags, b.iterations)
+        rehearsal._rehearse(data)                 # what the thread does before the next demand
+    shadow = rehearsal.shadow.monitor
+    assert rehearsal.rehearsed == 30 and shadow.counters.answered == 30
+    assert shadow.failures == rehearsed.monitor.failures and set(shadow.failures) == {LOCK.surface}
+    assert shadow.chain is not rehearsed.monitor.chain
+
+
+def test_a_rehearsal_gives_way_to_a_waiting_demand():
+    target = daemon(True)
+    serve(target, next(packets(1)))
+    target._waiting = True                        # a transport's thread is at the step lock
+    target.rehearsal._rehearse(target.rehearsal._last)
+    assert target.rehearsal.dropped == 1 and target.rehearsal.shadow.monitor.counters.received == 0
+
+
+def test_lockstep_demands_are_never_rehearsed():
+    target = daemon(True)
+    for data in packets(5, lockstep=True):
+        serve(target, data)
+    assert target.rehearsal.forecast.sequence is None and target.rehearsal._last is None
+
+
+def test_the_rehearsal_thread_rehearses_a_paced_real_time_run():
+    """25 demands 20 ms apart through a started daemon: the thread rehearses before the next one is due (it drops
+    one only when it wakes too late, so at least some are rehearsed), and every demand is answered."""
+    target = AllocatorDaemon(StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE)))
+    target.start([])
+    try:
+        start = time.perf_counter()
+        for k, data in enumerate(packets(25)):
+            time.sleep(max(0.0, start + k * SAMPLE_PERIOD_S - time.perf_counter()))
+            serve(target, data)
+        time.sleep(SAMPLE_PERIOD_S)
+        counts = target.timing()["rehearsals"]
+    finally:
+        target.stop()
+        import gc
+        gc.unfreeze()
+    assert counts["rehearsed"] >= 1 and counts["rehearsed"] + counts["dropped"] <= 25
+    assert target.monitor.counters.answered == 25
+
+
+@pytest.mark.parametrize("value", ["-1", "20", "nan"])
+def test_the_cli_refuses_a_lead_outside_the_period(value, capsys):
+    assert daemon_cli.main(["--rehearse-ms", value, "--listen", "tcp/127.0.0.1:1"]) == 2
+    assert "--rehearse-ms" in capsys.readouterr().err
