@@ -249,14 +249,11 @@ class StepMonitor:
         if self._make_chain is not None and self._spare is None:
             self._spare = self._prepared_chain()
 
-    def shadow(self) -> "StepMonitor":
-        """A monitor of the same vehicle, chains and budget that refuses no run (none is ever stale to it): the
-        daemon's rehearsals (``rehearsal``) run on it, never on this one."""
+    def new_chain(self) -> FallbackChain:
+        """A chain as this monitor makes one for a run (not set up): ValueError without a chain maker."""
         if self._make_chain is None:
-            raise ValueError("a shadow monitor needs chains of its own: give the monitor a chain maker")
-        twin = StepMonitor(self.vehicle, self._make_chain, self.budget_s, self.clock)
-        twin.stale_after_s = 0.0
-        return twin
+            raise ValueError("this monitor has one chain and no chain maker")
+        return self._make_chain()
 
     def step(self, demand: Demand, run_id: int, sequence: int, arrival_s: float, lockstep: bool = False,
              new_run: bool = False, time_usec: int = 0, failure_mask: int = 0,

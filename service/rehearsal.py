@@ -4,9 +4,10 @@ A real-time client sends a demand every period; between two, the allocator sleep
 machine (a virtual CPU that halts while idle, another tenant on the same core) the code and data of the step are
 evicted from the caches meanwhile: the first step after the pause runs 2-3× slower than the same step back to back.
 The daemon therefore runs the whole per-packet path once more shortly before the next demand is due: the last
-demand's bytes through a shadow :class:`~mpca.service.packets.PacketServer` (its own chain, the live failures),
-decoded, allocated and encoded, its answer thrown away. The live chain is never touched, so commands do not depend
-on rehearsals; a lockstep run is never rehearsed (its demands come back to back, the caches stay warm).
+demand's bytes through a shadow :class:`~mpca.service.packets.PacketServer` (a :class:`ShadowMonitor`: its own
+chain, the live failures), decoded, allocated and encoded, its answer thrown away. The live chain is never touched,
+so commands do not depend on rehearsals; a lockstep run is never rehearsed (its demands come back to back, the
+caches stay warm).
 
 :class:`ArrivalForecast` (pure) says when the next demand is due: a real-time client sends sequence k at
 t0 + k·period on its own clock, and the transit only ever adds delay, so the earliest recent arrival less its
@@ -56,6 +57,18 @@ class ArrivalForecast:
         return min(self._offsets) + (self.sequence + 1) * self.period_s
 
 
+class ShadowMonitor(StepMonitor):
+    """The monitor rehearsals run on: one chain for good, and no run refused. A new run keeps the chain as it is
+    (what a rehearsal computes is thrown away, and a fresh chain would be set up, milliseconds of work that holds
+    the interpreter lock, just before a demand)."""
+
+    def _take_spare(self):
+        return self.chain
+
+    def refuses_run(self, run_id: int, now_s: float) -> bool:
+        return False
+
+
 class Rehearsal:
     """The rehearsal thread of one daemon: :meth:`noted` after each answered real-time demand (under the step
     lock), :meth:`start` / :meth:`stop` with the daemon."""
@@ -65,7 +78,7 @@ class Rehearsal:
         """``monitor``: the live one (its failures are mirrored); ``lock``: the step lock; ``waiting()``: whether
         a demand is waiting for that lock (a rehearsal gives way between its stages)."""
         self.live, self.lock, self.waiting, self.lead_s = monitor, lock, waiting, lead_s
-        self.shadow = PacketServer(monitor.shadow())
+        self.shadow = PacketServer(ShadowMonitor(monitor.vehicle, monitor.new_chain(), monitor.budget_s))
         self.shadow.log = RateLimitedLog(_SILENT)   # its rejections are the live server's, already logged
         self.forecast = ArrivalForecast(period_s)
         self.rehearsed = self.dropped = 0
@@ -87,7 +100,6 @@ class Rehearsal:
 
     def start(self) -> None:
         self.shadow.monitor.warm_up()
-        self.shadow.monitor.make_spare()
         self._thread = threading.Thread(target=self._run, name="rehearsal", daemon=True)
         self._thread.start()
 
@@ -116,8 +128,6 @@ class Rehearsal:
                 self.dropped += 1   # the next demand came first, or this thread woke too late to finish before it
                 continue
             self._rehearse(data)
-            if not self.shadow.monitor.has_spare:   # a new run took the shadow's spare: the next, outside the lock
-                self.shadow.monitor.make_spare()
 
     def _rehearse(self, data: bytes) -> None:
         """``data`` through the shadow server (decode, allocate, encode, the next step's preparation), with the

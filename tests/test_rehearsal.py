@@ -13,7 +13,7 @@ from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind
 from mpca.schemas.vehicle import load_vehicle
 from mpca.service import cli as daemon_cli
 from mpca.service.daemon import AllocatorDaemon
-from mpca.service.monitor import FallbackChain, StepMonitor
+from mpca.service.monitor import STALE_PERIODS, FallbackChain, StepMonitor
 from mpca.service.rehearsal import ArrivalForecast
 
 VEHICLE = load_vehicle()
@@ -122,3 +122,20 @@ def test_the_rehearsal_thread_rehearses_a_paced_real_time_run():
 def test_the_cli_refuses_a_lead_outside_the_period(value, capsys):
     assert daemon_cli.main(["--rehearse-ms", value, "--listen", "tcp/127.0.0.1:1"]) == 2
     assert "--rehearse-ms" in capsys.readouterr().err
+
+
+def test_the_shadow_keeps_its_one_chain_through_new_runs():
+    """A new run (another client, a restart) sets up no chain in a rehearsal: that work would hold the
+    interpreter lock for milliseconds just before a demand."""
+    target = daemon(True)
+    rehearsal = target.rehearsal
+    chain = rehearsal.shadow.monitor.chain
+    solvers = chain.primary.target_solver, chain.primary.tracking_solver   # a reset makes new ones
+    for run_id in (1, 2, 3):
+        time.sleep(STALE_PERIODS * SAMPLE_PERIOD_S * 1.2)   # the last run has gone stale: the next may start
+        for data in packets(3, run_id=run_id):
+            serve(target, data)
+            rehearsal._rehearse(data)
+    assert rehearsal.shadow.monitor.chain is chain and rehearsal.shadow.monitor.counters.answered == 9
+    assert (chain.primary.target_solver, chain.primary.tracking_solver) == solvers
+    assert target.monitor.chain is not chain

@@ -118,8 +118,9 @@ def fly(session, scenario, vehicle, clock: str, duration_s: float) -> dict:
         timing = next((json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.timing("bench"), timeout=5.0)
                        if r.ok is not None), {})
         return percentiles(s.latencies_s) | {
-            "late": s.late, "lost": s.lost, "deadline_misses": s.deadline_misses, "fallbacks": s.fallbacks,
-            "wall_s": result.wall_time_s, "allocator_stages_us": timing.get("stages", {}),
+            "late": s.late, "late_steps": list(s.late_steps), "lost": s.lost, "deadline_misses": s.deadline_misses,
+            "fallbacks": s.fallbacks, "wall_s": result.wall_time_s, "allocator_stages_us": timing.get("stages", {}),
+            "rehearsals": timing.get("rehearsals"),
             "simulator_stages_ms": {"encode": percentiles(s.encode_s), "wake": percentiles(s.wake_s)}}
     finally:
         link.close()
@@ -166,7 +167,8 @@ def print_report(report: dict) -> None:
         name = f"load {c['load']}, " + ("no priority" if c["rt_priority"] is None else f"FIFO {c['rt_priority']}")
         for clock in ("lockstep", "realtime"):
             r = c[clock]
-            print(_row(f"{name:<22} {clock}", r) + f"  late {r['late']}, lost {r['lost']}, "
+            late = f" (steps {', '.join(map(str, r['late_steps']))})" if r["late_steps"] else ""
+            print(_row(f"{name:<22} {clock}", r) + f"  late {r['late']}{late}, lost {r['lost']}, "
                   f"deadline misses {r['deadline_misses']}, fallbacks {r['fallbacks']}")
             stages = r["allocator_stages_us"]
             if stages:
