@@ -127,6 +127,11 @@ class Rehearsal:
             if self.forecast.sequence != sequence or time.perf_counter() > due - self.lead_s + LATE_SLACK_S:
                 self.dropped += 1   # the next demand came first, or this thread woke too late to finish before it
                 continue
+            if not self.live.has_spare:
+                # a new run took the spare and the next is being set up: that work holds the interpreter lock for
+                # milliseconds at a time, and a rehearsal slowed by it would hold the step lock when the demand comes
+                self.dropped += 1
+                continue
             self._rehearse(data)
 
     def _rehearse(self, data: bytes) -> None:
