@@ -12,7 +12,9 @@ caches stay warm).
 :class:`ArrivalForecast` (pure) says when the next demand is due: a real-time client sends sequence k at
 t0 + k·period on its own clock, and the transit only ever adds delay, so the earliest recent arrival less its
 sequence's share gives t0. :class:`Rehearsal` is the thread that sleeps until ``lead_s`` before that time and
-rehearses under the step lock, giving way at once to a demand that is waiting for the lock.
+rehearses under the step lock, giving way at once to a demand that is waiting for the lock. It does not rehearse
+while the machine is busy (:func:`idle_share` of /proc/stat): on CPUs that other processes keep busy, the step's
+caches are not the bottleneck, and a rehearsal preempted while it holds the step lock would hold the demand up.
 """
 from __future__ import annotations
 
@@ -29,6 +31,22 @@ from .packets import PacketServer, RateLimitedLog
 REHEARSAL_LEAD_S = 0.002   # how long before the next demand is due the rehearsal starts (measured best, §6)
 FORECAST_KEEP = 50         # arrivals (1 s at 50 Hz) whose earliest gives the client's clock
 LATE_SLACK_S = 0.0005      # a rehearsal woken this much after its time is dropped (it would meet the demand)
+IDLE_SHARE_MIN = 0.25      # rehearse only while the CPUs were idle at least this share of the last second
+CPU_SAMPLE_S = 1.0
+PROC_STAT = "/proc/stat"
+
+
+def cpu_times(stat_text: str) -> tuple[int, int]:
+    """(idle, total) jiffies of all CPUs from the text of /proc/stat: its first line's user, nice, system, idle,
+    iowait, irq, softirq and steal (guest time is counted in user already); idle includes iowait."""
+    fields = [int(v) for v in stat_text.split("\n", 1)[0].split()[1:9]]
+    return fields[3] + fields[4], sum(fields)
+
+
+def idle_share(before: tuple[int, int], after: tuple[int, int]) -> float:
+    """The share of the CPUs' time spent idle between two :func:`cpu_times` samples (1.0 when no time passed)."""
+    total = after[1] - before[1]
+    return 1.0 if total <= 0 else (after[0] - before[0]) / total
 
 
 class ArrivalForecast:
@@ -81,16 +99,19 @@ class Rehearsal:
         self.shadow = PacketServer(ShadowMonitor(monitor.vehicle, monitor.new_chain(), monitor.budget_s))
         self.shadow.log = RateLimitedLog(_SILENT)   # its rejections are the live server's, already logged
         self.forecast = ArrivalForecast(period_s)
-        self.rehearsed = self.dropped = 0
+        self.rehearsed = self.dropped = self.busy_skips = 0
+        self.machine_busy = False   # the CPUs were idle less than IDLE_SHARE_MIN of the last second
+        self._cpu: tuple[float, tuple[int, int]] | None = None
         self._last: bytes | None = None
         self._noted = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def counts(self) -> dict:
-        """The rehearsals run and those dropped (the demand came first, or too little time was left), and the
-        lead (the daemon's timing query)."""
-        return {"rehearsed": self.rehearsed, "dropped": self.dropped, "lead_ms": self.lead_s * 1e3}
+        """The rehearsals run, those dropped (the demand came first, or too little time was left) and those
+        skipped because the machine was busy, and the lead (the daemon's timing query)."""
+        return {"rehearsed": self.rehearsed, "dropped": self.dropped, "skipped_busy": self.busy_skips,
+                "lead_ms": self.lead_s * 1e3}
 
     def noted(self, data: bytes, run_id: int, sequence: int, arrival_s: float) -> None:
         """A real-time demand was answered: forecast the next one and rehearse this one before it."""
@@ -117,6 +138,10 @@ class Rehearsal:
                 due, data, sequence = self.forecast.next_s(), self._last, self.forecast.sequence
             if due is None or data is None:
                 continue
+            self._sample_cpus()
+            if self.machine_busy:
+                self.busy_skips += 1
+                continue
             delay = due - self.lead_s - time.perf_counter()
             if delay <= 0:   # already too close to the next demand
                 self.dropped += 1
@@ -133,6 +158,23 @@ class Rehearsal:
                 self.dropped += 1
                 continue
             self._rehearse(data)
+
+    def _sample_cpus(self) -> None:
+        """Once a second, whether the machine is busy (:data:`IDLE_SHARE_MIN`). On busy CPUs a rehearsal does more
+        harm than good: preempted while it holds the step lock and the interpreter lock, it holds up the demand
+        until the scheduler runs it again (a tick, 4 ms); measured, 2 burners on 2 CPUs: p99 worse by ~1.3 ms.
+        Where /proc/stat cannot be read, the machine counts as idle."""
+        now = time.perf_counter()
+        if self._cpu is not None and now - self._cpu[0] < CPU_SAMPLE_S:
+            return
+        try:
+            with open(PROC_STAT) as stat:
+                sample = cpu_times(stat.read())
+        except (OSError, ValueError, IndexError):
+            return
+        if self._cpu is not None:
+            self.machine_busy = idle_share(self._cpu[1], sample) < IDLE_SHARE_MIN
+        self._cpu = (now, sample)
 
     def _rehearse(self, data: bytes) -> None:
         """``data`` through the shadow server (decode, allocate, encode, the next step's preparation), with the

@@ -7,7 +7,7 @@ layers its row allows, and every project import goes through the ``mpca`` namesp
     runtime     mpca.service.allocator, .monitor, .packets            contract, codec, allocation
     transports  mpca.service.zenoh_session, .zenoh_transport, .mavlink_endpoint, .realtime
                                                                       contract, codec, runtime
-    daemon      mpca.service.daemon, .cli, .telemetry                 everything below
+    daemon      mpca.service.daemon, .rehearsal, .cli, .telemetry     everything below
     simulator   mpca.sim_client.*                                     everything below but the daemon
     tools       tools/*.py                                            everything
 """
@@ -32,7 +32,8 @@ LAYERS = {   # layer: (module prefixes, layers it may import besides its own)
     "transports": (("mpca.service.zenoh_session", "mpca.service.zenoh_transport", "mpca.service.mavlink_endpoint",
                     "mpca.service.realtime"),
                    ("contract", "codec", "runtime")),
-    "daemon": (("mpca.service.daemon", "mpca.service.cli", "mpca.service.telemetry", "mpca.service"),
+    "daemon": (("mpca.service.daemon", "mpca.service.rehearsal", "mpca.service.cli", "mpca.service.telemetry",
+                "mpca.service"),
                ("contract", "codec", "allocation", "runtime", "transports")),
     "simulator": (("mpca.sim_client",), ("contract", "codec", "allocation", "runtime", "transports")),
 }

@@ -14,7 +14,8 @@ from mpca.schemas.vehicle import load_vehicle
 from mpca.service import cli as daemon_cli
 from mpca.service.daemon import AllocatorDaemon
 from mpca.service.monitor import STALE_PERIODS, FallbackChain, StepMonitor
-from mpca.service.rehearsal import ArrivalForecast
+from mpca.service import rehearsal as rehearsal_module
+from mpca.service.rehearsal import ArrivalForecast, cpu_times, idle_share
 
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
@@ -139,3 +140,24 @@ def test_the_shadow_keeps_its_one_chain_through_new_runs():
     assert rehearsal.shadow.monitor.chain is chain and rehearsal.shadow.monitor.counters.answered == 9
     assert (chain.primary.target_solver, chain.primary.tracking_solver) == solvers
     assert target.monitor.chain is not chain
+
+
+def test_the_machines_idle_share_comes_from_proc_stat():
+    before = cpu_times("cpu  100 5 50 800 20 1 4 10 7 0\ncpu0 1 2 3 4 5 6 7 8 9 0\n")
+    assert before == (820, 990)                                  # idle + iowait; the first eight fields
+    after = cpu_times("cpu  190 5 60 810 20 1 4 10 7 0\n")
+    assert idle_share(before, after) == pytest.approx(10 / 110)
+    assert idle_share(after, after) == 1.0
+
+
+def test_no_rehearsal_while_the_machine_is_busy(tmp_path, monkeypatch):
+    """Busy CPUs (idle less than a quarter of the last second): the rehearsal thread skips; idle again: it
+    rehearses again. The machine is read from /proc/stat (here a file the test writes)."""
+    stat = tmp_path / "stat"
+    monkeypatch.setattr(rehearsal_module, "PROC_STAT", str(stat))
+    rehearsal = daemon(True).rehearsal
+    for user, idle, busy in ((0, 0, False), (100, 10, True), (110, 100, False)):
+        stat.write_text(f"cpu  {user} 0 0 {idle} 0 0 0 0 0 0\n")
+        rehearsal._sample_cpus()
+        assert rehearsal.machine_busy is busy
+        rehearsal._cpu = (rehearsal._cpu[0] - rehearsal_module.CPU_SAMPLE_S, rehearsal._cpu[1])   # a second on
