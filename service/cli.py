@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rehearse-ms", type=float, default=REHEARSAL_LEAD_S * 1e3, metavar="MS",
                    help="rehearse each real-time step on a shadow chain this long before the next demand is due, "
                         "so that it finds its code and data in the caches (one more step of CPU per period; "
-                        "never in lockstep); 0: off (default: %(default)s)")
+                        "never in lockstep or while the CPUs are busy); 0: off (default: %(default)s)")
     p.add_argument("--actuators", metavar="ZETA,W,T,B", default=None,
                    help="override the vehicle file's actuators: damping ζ for all, natural frequencies in rad/s "
                         "for wing, tail and body surfaces (the paper's tables), e.g. 0.7,12,8,5")

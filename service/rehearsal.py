@@ -162,7 +162,8 @@ class Rehearsal:
     def _sample_cpus(self) -> None:
         """Once a second, whether the machine is busy (:data:`IDLE_SHARE_MIN`). On busy CPUs a rehearsal does more
         harm than good: preempted while it holds the step lock and the interpreter lock, it holds up the demand
-        until the scheduler runs it again (a tick, 4 ms); measured, 2 burners on 2 CPUs: p99 worse by ~1.3 ms.
+        until the scheduler runs it again (up to a tick, 4 ms here); beside 2 burners on 2 CPUs the real-time p99
+        was worse by 1.3 ms on average over six pairs of flights.
         Where /proc/stat cannot be read, the machine counts as idle."""
         now = time.perf_counter()
         if self._cpu is not None and now - self._cpu[0] < CPU_SAMPLE_S:
