@@ -193,12 +193,11 @@ class Rehearsal:
             self.rehearsed += 1
 
     def _mirror_failures(self) -> None:
-        live, shadow = self.live.failures, self.shadow.monitor.failures
-        if live == shadow:
-            return
-        for surface in set(live) | set(shadow):
-            if live.get(surface) != shadow.get(surface):
-                self.shadow.monitor.set_failure(live.get(surface, Failure(surface, FailureKind.NONE)))
+        """The live failures onto the shadow (``set_failure`` leaves a surface alone when nothing changed)."""
+        live, shadow = self.live.failures, self.shadow.monitor
+        if live != shadow.failures:
+            for surface in set(live) | set(shadow.failures):
+                shadow.set_failure(live.get(surface, Failure(surface, FailureKind.NONE)))
 
 
 _SILENT = logging.getLogger("mpca.allocator.rehearsal")
