@@ -16,6 +16,11 @@ Off by default:
 - ``--cpu LIST``: CPU affinity, e.g. ``1`` or ``0,1`` or ``0-3``.
 - ``--lock-memory``: ``mlockall(MCL_CURRENT | MCL_FUTURE)``, so no page of the process is ever swapped out or
   faulted in on the step path.
+- ``--cpu-latency-us US``: the CPUs kept within US µs of waking while the process runs (the kernel's CPU latency
+  request, ``/dev/cpu_dma_latency``, held open: idle states slower to leave are not entered; 0: an idle CPU
+  polls instead of halting). Machine-wide and costly in power (on a virtual machine the host sees the CPUs busy);
+  nothing runnable waits for it, the idle loop gives way at once. Where the device may not be written (root only
+  by default), a warning says so.
 
 The interpreter's thread switch interval is always shortened (``SWITCH_INTERVAL_S``): a thread that has data to
 hand on (a Zenoh callback with a command) then waits at most that long for the interpreter lock held by a
@@ -37,10 +42,13 @@ SWITCH_INTERVAL_S = 0.0002   # 0.2 ms, against Python's 5 ms
 SCHED_SLICE_US = 100          # the shortest slice the kernel accepts (100 µs .. 100 ms)
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}   # syscall numbers
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+CPU_LATENCY_MAX_US = 1_000_000
+_cpu_latency_request = None   # the device, open: the kernel keeps the request until it is closed
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The four options, as both CLIs offer them."""
+    """The five options, as both CLIs offer them."""
     group = parser.add_argument_group("real-time deployment")
     group.add_argument("--sched-slice-us", type=int, metavar="US", default=SCHED_SLICE_US,
                        help="time slice asked of the fair scheduler, 100..100000 us, so that a waking thread is "
@@ -54,6 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--lock-memory", action="store_true",
                        help="lock all present and future memory (mlockall): no page faults on the step path "
                             "(default: off)")
+    group.add_argument("--cpu-latency-us", type=int, metavar="US", default=None,
+                       help="keep every CPU within US microseconds of waking while running (/dev/cpu_dma_latency, "
+                            "machine-wide: deeper idle states are not entered; 0: idle CPUs poll, which costs power); "
+                            "a warning if not permitted (default: off)")
 
 
 def parse_cpus(text: str) -> set[int]:
@@ -103,6 +115,28 @@ def request_slice(slice_us: int) -> str | None:
     return None
 
 
+def hold_cpu_latency(latency_us: int) -> str | None:
+    """Ask the kernel to keep every CPU within ``latency_us`` µs of waking, until the process ends (its CPU latency
+    request: ``/dev/cpu_dma_latency`` written and held open). A second call replaces the first. A warning where the
+    device may not be written, else None. ValueError outside 0..``CPU_LATENCY_MAX_US``."""
+    global _cpu_latency_request
+    if not 0 <= latency_us <= CPU_LATENCY_MAX_US:
+        raise ValueError(f"--cpu-latency-us {latency_us}: expected 0..{CPU_LATENCY_MAX_US}")
+    try:
+        device = open(CPU_LATENCY_DEVICE, "wb", buffering=0)
+        try:
+            device.write(struct.pack("i", latency_us))
+        except OSError:
+            device.close()
+            raise
+    except OSError as err:
+        return f"--cpu-latency-us {latency_us}: not applied ({err.strerror or err}); the CPUs' idle states unchanged"
+    previous, _cpu_latency_request = _cpu_latency_request, device
+    if previous is not None:
+        previous.close()
+    return None
+
+
 def _each_thread(action) -> None:
     """``action(tid)`` for every thread of this process; one that has ended meanwhile is skipped (ESRCH)."""
     for tid in _threads():
@@ -114,7 +148,7 @@ def _each_thread(action) -> None:
 
 def apply(args) -> list[str]:
     """Apply what ``args`` asks for; the warnings (also logged) for what could not be done. ValueError for a bad
-    ``--sched-slice-us``, ``--rt-priority`` or ``--cpu`` value."""
+    ``--sched-slice-us``, ``--rt-priority``, ``--cpu`` or ``--cpu-latency-us`` value."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     warnings = []
     if args.sched_slice_us:   # before SCHED_FIFO: it sets the policy back to SCHED_OTHER
@@ -139,6 +173,10 @@ def apply(args) -> list[str]:
         libc = ctypes.CDLL(None, use_errno=True)
         if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
             warnings.append(f"--lock-memory: mlockall failed ({os.strerror(ctypes.get_errno())}); memory not locked")
+    if args.cpu_latency_us is not None:
+        warning = hold_cpu_latency(args.cpu_latency_us)
+        if warning is not None:
+            warnings.append(warning)
     for warning in warnings:
         log.warning("%s", warning)
     return warnings

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +20,7 @@ from mpca.service import realtime
 before, asked = int(sys.argv[1]), int(sys.argv[2])
 if before:
     realtime.request_slice(before)
-args = argparse.Namespace(sched_slice_us=asked, rt_priority=None, cpu=None, lock_memory=False)
+args = argparse.Namespace(sched_slice_us=asked, rt_priority=None, cpu=None, lock_memory=False, cpu_latency_us=None)
 warnings = realtime.apply(args)
 late = threading.Thread(target=threading.Event().wait, args=(2.0,), daemon=True)
 late.start()
@@ -71,3 +72,53 @@ def test_a_slice_outside_the_kernels_range_is_refused_by_both_commands(slice_us,
     assert "--sched-slice-us" in capsys.readouterr().err
     assert sim_cli.main(["--scenario", "T1-1", "--sched-slice-us", str(slice_us)]) == 2
     assert "--sched-slice-us" in capsys.readouterr().err
+
+
+# In a child: ask for each latency in turn through the options, and read the kernel's CPU latency after each.
+CPU_LATENCY_CHILD = """
+import argparse, json, struct, sys
+from mpca.service import realtime
+out = {"warnings": [], "held": []}
+for asked in map(int, sys.argv[1:]):
+    args = argparse.Namespace(sched_slice_us=0, rt_priority=None, cpu=None, lock_memory=False, cpu_latency_us=asked)
+    out["warnings"] += realtime.apply(args)
+    with open(realtime.CPU_LATENCY_DEVICE, "rb") as device:
+        out["held"].append(struct.unpack("i", device.read(4))[0])
+print(json.dumps(out))
+"""
+
+
+def kernel_cpu_latency_us() -> int:
+    """The CPU latency the kernel keeps now: the least of every open request (root may read it)."""
+    try:
+        return struct.unpack("i", Path(realtime.CPU_LATENCY_DEVICE).read_bytes()[:4])[0]
+    except OSError as err:
+        pytest.skip(f"{realtime.CPU_LATENCY_DEVICE} cannot be read here ({err.strerror})")
+
+
+def test_the_cpu_latency_is_held_while_the_process_runs_a_second_request_replaces_the_first_and_exit_drops_it():
+    before = kernel_cpu_latency_us()
+    if before <= 7:
+        pytest.skip(f"another process holds the CPUs within {before} us already")
+    out = subprocess.run([sys.executable, "-c", CPU_LATENCY_CHILD, "7", "50"], capture_output=True, text=True,
+                         timeout=60, check=True, cwd=Path(__file__).resolve().parent.parent)
+    got = json.loads(out.stdout)
+    assert got == {"warnings": [], "held": [min(before, 7), min(before, 50)]}
+    assert kernel_cpu_latency_us() == before
+
+
+def test_a_cpu_latency_device_that_cannot_be_written_gives_a_warning(tmp_path, monkeypatch):
+    monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", str(tmp_path))   # a directory: open fails
+    warning = realtime.hold_cpu_latency(0)
+    assert warning is not None and warning.startswith("--cpu-latency-us 0: not applied")
+    assert realtime._cpu_latency_request is None
+
+
+@pytest.mark.parametrize("latency_us", [-1, realtime.CPU_LATENCY_MAX_US + 1])
+def test_a_cpu_latency_outside_its_range_is_refused_by_both_commands(latency_us, capsys):
+    with pytest.raises(ValueError, match="--cpu-latency-us"):
+        realtime.hold_cpu_latency(latency_us)
+    assert daemon_cli.main(["--cpu-latency-us", str(latency_us), "--listen", "tcp/127.0.0.1:1"]) == 2
+    assert "--cpu-latency-us" in capsys.readouterr().err
+    assert sim_cli.main(["--scenario", "T1-1", "--cpu-latency-us", str(latency_us)]) == 2
+    assert "--cpu-latency-us" in capsys.readouterr().err

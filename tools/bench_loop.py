@@ -10,14 +10,15 @@ loop after the command arrived.
 
 ``--load K`` starts K CPU-burning processes of its own for the measurement (they stop by themselves after the
 bench's time, and the bench stops them by pid); ``--rt-priority N`` runs the allocator and this simulator under
-SCHED_FIFO N (``--cpu``, ``--lock-memory`` likewise). ``--matrix`` runs the three configurations of the README
-in turn (idle; 2 burners; 4 burners with priority 50). In the same process, the in-process wire link (codec +
-deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the step without Zenoh: both
-step on each demand of one lockstep flight, back to back in alternating order, and the wire's overhead is the p50
-of the per-step differences (the machine's speed drifts between two separate runs).
+SCHED_FIFO N (``--cpu``, ``--lock-memory``, ``--cpu-latency-us`` likewise). ``--matrix`` runs the three
+configurations of the README in turn (idle; 2 burners; 4 burners with priority 50). In the same process, the
+in-process wire link (codec + deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the
+step without Zenoh: both step on each demand of one lockstep flight, back to back in alternating order, and the
+wire's overhead is the p50 of the per-step differences (the machine's speed drifts between two separate runs).
 
-Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"configurations": [{"load", "rt_priority", "lockstep": {...},
-"realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...}, "wire_overhead_p50_ms"}``.
+Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configurations": [{"load", "rt_priority",
+"lockstep": {...}, "realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...},
+"wire_overhead_p50_ms"}``.
 """
 from __future__ import annotations
 
@@ -44,6 +45,7 @@ from mpca.sim_client.wire_link import WireLink  # noqa: E402
 from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
 
 MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the README's three configurations
+OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "lock_memory", "cpu_latency_us")   # as both processes ran
 BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
 
 
@@ -102,6 +104,8 @@ def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[
         command += ["--cpu", args.cpu]
     if args.zenoh_config is not None:
         command += ["--zenoh-config", str(args.zenoh_config)]
+    if args.cpu_latency_us is not None:
+        command += ["--cpu-latency-us", str(args.cpu_latency_us)]
     return command + (["--lock-memory"] if args.lock_memory else [])
 
 
@@ -138,7 +142,8 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
     try:
         # as mpca-sim does in every configuration (the switch interval; the options asked for)
         report["warnings"] = realtime.apply(argparse.Namespace(
-            sched_slice_us=args.sched_slice_us, rt_priority=rt_priority, cpu=args.cpu, lock_memory=args.lock_memory))
+            sched_slice_us=args.sched_slice_us, rt_priority=rt_priority, cpu=args.cpu, lock_memory=args.lock_memory,
+            cpu_latency_us=args.cpu_latency_us))
         session = open_session("peer", connect=[endpoint], config_file=args.zenoh_config)
         try:
             for clock, duration in (("lockstep", args.lockstep_duration), ("realtime", args.realtime_duration)):
@@ -161,7 +166,8 @@ def _row(name: str, r: dict) -> str:
 
 
 def print_report(report: dict) -> None:
-    print(f"scenario {report['scenario']}; demand->command latency over Zenoh on loopback")
+    print(f"scenario {report['scenario']}; demand->command latency over Zenoh on loopback; "
+          + ", ".join(f"{name} {value}" for name, value in report["options"].items()))
     print(f"{'configuration, path':<32} {'steps':>6} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7}  notes")
     for c in report["configurations"]:
         name = f"load {c['load']}, " + ("no priority" if c["rt_priority"] is None else f"FIFO {c['rt_priority']}")
@@ -196,6 +202,9 @@ def main(argv=None) -> int:
                         help="the allocator's rehearsal lead (0: off; default: %(default)s)")
     parser.add_argument("--cpu", default=None, metavar="LIST", help="CPU affinity of both (default: none)")
     parser.add_argument("--lock-memory", action="store_true", help="mlockall in both")
+    parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                        help="both hold the CPUs within US us of waking (/dev/cpu_dma_latency; 0: idle CPUs poll; "
+                             "default: off)")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
     parser.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
                         help="Zenoh configuration file (JSON5) of both sessions (default: none)")
@@ -206,7 +215,8 @@ def main(argv=None) -> int:
 
     scenario = get_scenario(args.scenario)
     vehicle = scenario_vehicle(scenario)
-    report = {"scenario": args.scenario, "configurations": [
+    options = {name: getattr(args, name) for name in OPTIONS}
+    report = {"scenario": args.scenario, "options": options, "configurations": [
         configuration(args, scenario, vehicle, load, priority)
         for load, priority in (MATRIX if args.matrix else ((args.load, args.rt_priority),))]}
     paired = PairedLinks(WireLink(vehicle), Allocator(vehicle, "mpca"))
