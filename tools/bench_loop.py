@@ -10,11 +10,12 @@ loop after the command arrived.
 
 ``--load K`` starts K CPU-burning processes of its own for the measurement (they stop by themselves after the
 bench's time, and the bench stops them by pid); ``--rt-priority N`` runs the allocator and this simulator under
-SCHED_FIFO N (``--cpu``, ``--lock-memory``, ``--cpu-latency-us`` likewise). ``--matrix`` runs the three
-configurations of the README in turn (idle; 2 burners; 4 burners with priority 50). In the same process, the
-in-process wire link (codec + deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the
-step without Zenoh: both step on each demand of one lockstep flight, back to back in alternating order, and the
-wire's overhead is the p50 of the per-step differences (the machine's speed drifts between two separate runs).
+SCHED_FIFO N (``--cpu``, ``--lock-memory``, ``--cpu-latency-us`` likewise; ``--allocator-cpu`` gives the allocator
+CPUs of its own). ``--matrix`` runs the three configurations of the README in turn (idle; 2 burners; 4 burners with
+priority 50). In the same process, the in-process wire link (codec + deadline monitor, no transport) and the
+allocator alone (``Allocator``, MPCA) give the step without Zenoh: both step on each demand of one lockstep flight,
+back to back in alternating order, and the wire's overhead is the p50 of the per-step differences (the machine's
+speed drifts between two separate runs).
 
 Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configurations": [{"load", "rt_priority",
 "lockstep": {...}, "realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...},
@@ -45,7 +46,7 @@ from mpca.sim_client.wire_link import WireLink  # noqa: E402
 from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
 
 MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the README's three configurations
-OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "lock_memory", "cpu_latency_us")   # as both processes ran
+OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "allocator_cpu", "lock_memory", "cpu_latency_us")   # as both processes ran
 BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
 
 
@@ -100,8 +101,9 @@ def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[
     command += ["--sched-slice-us", str(args.sched_slice_us), "--rehearse-ms", str(args.rehearse_ms)]
     if rt_priority is not None:
         command += ["--rt-priority", str(rt_priority)]
-    if args.cpu is not None:
-        command += ["--cpu", args.cpu]
+    cpu = args.cpu if args.allocator_cpu is None else args.allocator_cpu
+    if cpu is not None:
+        command += ["--cpu", cpu]
     if args.zenoh_config is not None:
         command += ["--zenoh-config", str(args.zenoh_config)]
     if args.cpu_latency_us is not None:
@@ -201,6 +203,9 @@ def main(argv=None) -> int:
     parser.add_argument("--rehearse-ms", type=float, default=REHEARSAL_LEAD_S * 1e3, metavar="MS",
                         help="the allocator's rehearsal lead (0: off; default: %(default)s)")
     parser.add_argument("--cpu", default=None, metavar="LIST", help="CPU affinity of both (default: none)")
+    parser.add_argument("--allocator-cpu", default=None, metavar="LIST",
+                        help="the allocator's own CPU affinity, e.g. --cpu 0 --allocator-cpu 1: each on its own CPU "
+                             "(default: as --cpu)")
     parser.add_argument("--lock-memory", action="store_true", help="mlockall in both")
     parser.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                         help="both hold the CPUs within US us of waking (/dev/cpu_dma_latency; 0: idle CPUs poll; "
