@@ -56,6 +56,18 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def cpu_jiffies() -> list[int]:
+    """All CPUs' user, nice, system, idle, iowait, irq, softirq and steal time so far (/proc/stat, 1/100 s)."""
+    with open("/proc/stat") as stat:
+        return [int(v) for v in stat.readline().split()[1:9]]
+
+
+def steal_share(before: list[int], after: list[int]) -> float:
+    """The share of the CPUs' time the host took (steal) between two :func:`cpu_jiffies` samples."""
+    spent = [b - a for a, b in zip(before, after)]
+    return spent[7] / sum(spent) if sum(spent) > 0 else 0.0
+
+
 def percentiles(seconds) -> dict:
     ms = np.asarray(seconds) * 1e3
     if ms.size == 0:
@@ -119,14 +131,15 @@ def fly(session, scenario, vehicle, clock: str, duration_s: float) -> dict:
             raise SystemExit("bench_loop: the allocator did not come up")
         if not link.wait_until_free(5.0):   # as mpca-sim does: the last flight's run may still own the id
             raise SystemExit(f"bench_loop: run {link.busy_with()} still owns the vehicle id")
+        before = cpu_jiffies()
         result = run(scenario, link, vehicle=vehicle, duration_s=duration_s)
-        s = link.stats
+        steal, s = steal_share(before, cpu_jiffies()), link.stats
         timing = next((json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.timing("bench"), timeout=5.0)
                        if r.ok is not None), {})
         return percentiles(s.latencies_s) | {
             "late": s.late, "late_steps": list(s.late_steps), "lost": s.lost, "deadline_misses": s.deadline_misses,
             "fallbacks": s.fallbacks, "wall_s": result.wall_time_s, "allocator_stages_us": timing.get("stages", {}),
-            "rehearsals": timing.get("rehearsals"),
+            "rehearsals": timing.get("rehearsals"), "host_steal_share": steal,
             "simulator_stages_ms": {"encode": percentiles(s.encode_s), "wake": percentiles(s.wake_s)}}
     finally:
         link.close()
@@ -177,7 +190,8 @@ def print_report(report: dict) -> None:
             r = c[clock]
             late = f" (steps {', '.join(map(str, r['late_steps']))})" if r["late_steps"] else ""
             print(_row(f"{name:<22} {clock}", r) + f"  late {r['late']}{late}, lost {r['lost']}, "
-                  f"deadline misses {r['deadline_misses']}, fallbacks {r['fallbacks']}")
+                  f"deadline misses {r['deadline_misses']}, fallbacks {r['fallbacks']}, "
+                  f"host steal {r['host_steal_share']:.1%}")
             stages = r["allocator_stages_us"]
             if stages:
                 print(f"{'':<32} allocator p50/p99 us: " + ", ".join(
