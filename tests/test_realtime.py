@@ -109,9 +109,10 @@ def test_the_cpu_latency_is_held_while_the_process_runs_a_second_request_replace
 
 def test_a_cpu_latency_device_that_cannot_be_written_gives_a_warning(tmp_path, monkeypatch):
     monkeypatch.setattr(realtime, "CPU_LATENCY_DEVICE", str(tmp_path))   # a directory: open fails
+    held = realtime._cpu_latency_request
     warning = realtime.hold_cpu_latency(0)
     assert warning is not None and warning.startswith("--cpu-latency-us 0: not applied")
-    assert realtime._cpu_latency_request is None
+    assert realtime._cpu_latency_request is held   # nothing replaced, nothing left open
 
 
 @pytest.mark.parametrize("latency_us", [-1, realtime.CPU_LATENCY_MAX_US + 1])

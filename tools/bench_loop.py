@@ -46,7 +46,8 @@ from mpca.sim_client.wire_link import WireLink  # noqa: E402
 from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
 
 MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the README's three configurations
-OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "allocator_cpu", "lock_memory", "cpu_latency_us")   # as both processes ran
+# the options both processes ran with, as the report records them
+OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "allocator_cpu", "lock_memory", "cpu_latency_us")
 BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
 
 
