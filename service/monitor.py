@@ -147,7 +147,6 @@ class StepMonitor:
         self._make_chain = chain if callable(chain) else None
         self.chain = chain() if callable(chain) else chain
         self._spare: FallbackChain | None = None
-        self._spare_for: dict[int, Failure] = {}   # the failures the spare was prepared for
         self.failures: dict[int, Failure] = {}   # the failures in force, by surface
         self.counters = Counters()
         self.run_id: int | None = None
@@ -211,9 +210,6 @@ class StepMonitor:
             self.failures[failure.surface] = failure
         bit = 1 << failure.surface
         self.failure_mask = self.failure_mask & ~bit if failure.kind == FailureKind.NONE else self.failure_mask | bit
-        # a spare prepared for the failures before is made anew for these (make_spare), and a chain that no run has
-        # started yet gives way to one: every run starts on a chain prepared for the failures in force
-        self._spare, self._fresh = None, False
 
     # -- the step -----------------------------------------------------------------------------------
     def _new_run(self, run_id: int) -> None:
@@ -224,25 +220,23 @@ class StepMonitor:
         self.last_command = self.vehicle.preferred_rad.copy()
 
     def _take_spare(self) -> FallbackChain:
-        """The chain for a new run: the spare made in idle time for the failures in force, or one made now (none
-        made, or made before the last report). Without a chain maker, the present chain reset and prepared."""
+        """The chain for a new run: the spare made in idle time (or made now), with the failures in force.
+        Without a chain maker, the present chain reset."""
         if self._make_chain is None:
             for stage in self.chain.stages:
                 stage.method.reset()
-                stage.method.prepare()
             return self.chain
         spare, self._spare = self._spare, None
-        return spare if spare is not None and self._spare_for == self.failures else self._prepared_chain()[0]
-
-    def _prepared_chain(self) -> tuple[FallbackChain, dict[int, Failure]]:
-        """A new chain with the failures in force, warmed up and prepared for them, and those failures (a
-        snapshot: reports may come in meanwhile, from another thread)."""
-        chain, failures = self._make_chain(), dict(self.failures)
-        for failure in failures.values():
-            for stage in chain.stages:
+        spare = self._prepared_chain() if spare is None else spare
+        for failure in self.failures.values():
+            for stage in spare.stages:
                 stage.method.set_failure(failure)
+        return spare
+
+    def _prepared_chain(self) -> FallbackChain:
+        chain = self._make_chain()
         self._warm(chain)
-        return chain, failures
+        return chain
 
     @property
     def has_spare(self) -> bool:
@@ -253,8 +247,7 @@ class StepMonitor:
         """Make and set up the next run's chain now, in idle time (the daemon's watchdog calls it outside the step
         lock whenever a run has taken the last one), so that the first demand of the next run pays no set-up."""
         if self._make_chain is not None and self._spare is None:
-            chain, self._spare_for = self._prepared_chain()
-            self._spare = chain
+            self._spare = self._prepared_chain()
 
     def new_chain(self) -> FallbackChain:
         """A chain as this monitor makes one for a run (not set up): ValueError without a chain maker."""

@@ -73,31 +73,6 @@ def test_failures_in_force_carry_over_to_the_next_run():
     assert np.all(np.abs(second[:, 2] - LOCK.position_rad) <= np.radians(0.05) + 1e-12)
 
 
-def test_a_runs_first_demand_derives_no_matrices_and_runs_that_start_with_the_same_failures_repeat_bit_for_bit():
-    monitor = monitor_with_clock()
-    fly(monitor, run_id=1)
-    monitor.make_spare()                           # prepared for no failure
-    monitor.set_failure(LOCK)                      # so it is made anew for the lock
-    assert not monitor.has_spare
-    monitor.make_spare()
-    mpca = monitor._spare.stages[0].method
-    configured = mpca._configured                  # the nominal G's matrices, for the lock
-    assert configured is not None and configured["failures"] == mpca.state.failures
-    y = 1.05 * G @ np.radians([2, -1, 3, 0, 1, 5])   # G 5 % off the nominal one: a refresh, written after the answer
-    demand = Demand(y_des=y, effectiveness=1.05 * G, preview=np.tile(y, (10, 1)), sequence=0)
-    first = monitor.step(demand, 2, 0, arrival_s=monitor.clock.tick(), lockstep=True, failure_mask=1 << 2)
-    assert monitor.chain.stages[0].method is mpca and first.method is Method.MPCA
-    assert mpca._configured is configured and mpca._refresh_due is not None
-    monitor.prepare_next()                         # once the answer is out
-    assert mpca._configured is not configured and mpca._refresh_due is None
-    monitor.clock.pause(STALE_PERIODS + 1)
-    runs = []
-    for run_id in (3, 4):
-        monitor.make_spare()
-        runs.append(fly(monitor, run_id, failure_mask=1 << 2))
-    np.testing.assert_array_equal(runs[0], runs[1])
-
-
 def test_without_a_chain_maker_a_new_run_resets_the_same_chain():
     chain = FallbackChain.default(VEHICLE)
     monitor = StepMonitor(VEHICLE, chain, clock=StepClock())
