@@ -36,10 +36,15 @@ CPU_SAMPLE_S = 1.0
 PROC_STAT = "/proc/stat"
 
 
+def cpu_fields(stat_text: str) -> list[int]:
+    """All CPUs' user, nice, system, idle, iowait, irq, softirq and steal jiffies from the text of /proc/stat (its
+    first line; guest time is counted in user already)."""
+    return [int(v) for v in stat_text.split("\n", 1)[0].split()[1:9]]
+
+
 def cpu_times(stat_text: str) -> tuple[int, int]:
-    """(idle, total) jiffies of all CPUs from the text of /proc/stat: its first line's user, nice, system, idle,
-    iowait, irq, softirq and steal (guest time is counted in user already); idle includes iowait."""
-    fields = [int(v) for v in stat_text.split("\n", 1)[0].split()[1:9]]
+    """(idle, total) jiffies of all CPUs (:func:`cpu_fields`); idle includes iowait."""
+    fields = cpu_fields(stat_text)
     return fields[3] + fields[4], sum(fields)
 
 

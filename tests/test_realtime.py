@@ -64,14 +64,20 @@ def test_slice_zero_asks_for_nothing():
         == {realtime.SCHED_SLICE_US * 1000}
 
 
-@pytest.mark.parametrize("slice_us", [1, 99, 100_001])
-def test_a_slice_outside_the_kernels_range_is_refused_by_both_commands(slice_us, capsys):
-    with pytest.raises(ValueError, match="100..100000"):
-        realtime.request_slice(slice_us)
-    assert daemon_cli.main(["--sched-slice-us", str(slice_us), "--listen", "tcp/127.0.0.1:1"]) == 2
-    assert "--sched-slice-us" in capsys.readouterr().err
-    assert sim_cli.main(["--scenario", "T1-1", "--sched-slice-us", str(slice_us)]) == 2
-    assert "--sched-slice-us" in capsys.readouterr().err
+@pytest.mark.parametrize("option, value, check, message", [
+    ("--sched-slice-us", 1, realtime.request_slice, "100..100000"),
+    ("--sched-slice-us", 99, realtime.request_slice, "100..100000"),
+    ("--sched-slice-us", 100_001, realtime.request_slice, "100..100000"),
+    ("--cpu-latency-us", -1, realtime.hold_cpu_latency, "--cpu-latency-us"),
+    ("--cpu-latency-us", realtime.CPU_LATENCY_MAX_US + 1, realtime.hold_cpu_latency, "--cpu-latency-us"),
+])
+def test_a_value_outside_its_range_is_refused_by_both_commands(option, value, check, message, capsys):
+    with pytest.raises(ValueError, match=message):
+        check(value)
+    assert daemon_cli.main([option, str(value), "--listen", "tcp/127.0.0.1:1"]) == 2
+    assert option in capsys.readouterr().err
+    assert sim_cli.main(["--scenario", "T1-1", option, str(value)]) == 2
+    assert option in capsys.readouterr().err
 
 
 # In a child: ask for each latency in turn through the options, and read the kernel's CPU latency after each.
@@ -113,13 +119,3 @@ def test_a_cpu_latency_device_that_cannot_be_written_gives_a_warning(tmp_path, m
     warning = realtime.hold_cpu_latency(0)
     assert warning is not None and warning.startswith("--cpu-latency-us 0: not applied")
     assert realtime._cpu_latency_request is held   # nothing replaced, nothing left open
-
-
-@pytest.mark.parametrize("latency_us", [-1, realtime.CPU_LATENCY_MAX_US + 1])
-def test_a_cpu_latency_outside_its_range_is_refused_by_both_commands(latency_us, capsys):
-    with pytest.raises(ValueError, match="--cpu-latency-us"):
-        realtime.hold_cpu_latency(latency_us)
-    assert daemon_cli.main(["--cpu-latency-us", str(latency_us), "--listen", "tcp/127.0.0.1:1"]) == 2
-    assert "--cpu-latency-us" in capsys.readouterr().err
-    assert sim_cli.main(["--scenario", "T1-1", "--cpu-latency-us", str(latency_us)]) == 2
-    assert "--cpu-latency-us" in capsys.readouterr().err

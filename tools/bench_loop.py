@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 from mpca.schemas import keys  # noqa: E402
 from mpca.service import realtime  # noqa: E402
 from mpca.service.allocator import Allocator  # noqa: E402
-from mpca.service.rehearsal import REHEARSAL_LEAD_S  # noqa: E402
+from mpca.service.rehearsal import PROC_STAT, REHEARSAL_LEAD_S, cpu_fields  # noqa: E402
 from mpca.service.zenoh_session import open_session  # noqa: E402
 from mpca.sim_client.loop import run, scenario_vehicle  # noqa: E402
 from mpca.sim_client.scenarios import get_scenario  # noqa: E402
@@ -58,9 +58,9 @@ def free_port() -> int:
 
 
 def cpu_jiffies() -> list[int]:
-    """All CPUs' user, nice, system, idle, iowait, irq, softirq and steal time so far (/proc/stat, 1/100 s)."""
-    with open("/proc/stat") as stat:
-        return [int(v) for v in stat.readline().split()[1:9]]
+    """All CPUs' time so far by kind (:func:`~mpca.service.rehearsal.cpu_fields`, 1/100 s)."""
+    with open(PROC_STAT) as stat:
+        return cpu_fields(stat.read())
 
 
 def steal_share(before: list[int], after: list[int]) -> float:
