@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -146,7 +146,10 @@ class StepMonitor:
             chain = lambda: FallbackChain.default(vehicle)   # noqa: E731
         self._make_chain = chain if callable(chain) else None
         self.chain = chain() if callable(chain) else chain
-        self._spare: FallbackChain | None = None
+        self._spare: FallbackChain | None = None      # the next run's chain, made in pieces (advance_spare)
+        self._spare_for: dict[int, Failure] = {}       # the failures it was prepared for
+        self._spare_pieces: Iterator[None] | None = None
+        self._chain_for: dict[int, Failure] = {}       # the failures the present chain was prepared for
         self.failures: dict[int, Failure] = {}   # the failures in force, by surface
         self.counters = Counters()
         self.run_id: int | None = None
@@ -213,41 +216,92 @@ class StepMonitor:
 
     # -- the step -----------------------------------------------------------------------------------
     def _new_run(self, run_id: int) -> None:
+        """A new run starts on the chain warmed up at start while it is prepared for the failures in force, else on
+        the spare; one prepared for other failures is prepared again now, so that every run that starts with the
+        same failures starts from the same state whatever was ready in time."""
         self.run_id, self.last_sequence = run_id, None
-        if not self._fresh:   # a chain just warmed up and prepared needs no second start
-            self.chain = self._take_spare()
+        if not (self._fresh and self._chain_for == self.failures):
+            self.chain, self._chain_for = self._take_spare()
+        if self._chain_for != self.failures:
+            self._chain_for = self._prepare_for_failures(self.chain, self._chain_for)
         self._fresh = False
         self.last_command = self.vehicle.preferred_rad.copy()
 
-    def _take_spare(self) -> FallbackChain:
-        """The chain for a new run: the spare made in idle time (or made now), with the failures in force.
-        Without a chain maker, the present chain reset."""
+    def _take_spare(self) -> tuple[FallbackChain, dict[int, Failure]]:
+        """The chain for a new run and the failures it was prepared for: the spare, finished now if it was not
+        yet. Without a chain maker, the present chain restarted."""
         if self._make_chain is None:
-            for stage in self.chain.stages:
-                stage.method.reset()
-            return self.chain
+            self._restart(self.chain)
+            return self.chain, dict(self.failures)
+        while self._spare is None:
+            self._advance_pieces()
         spare, self._spare = self._spare, None
-        spare = self._prepared_chain() if spare is None else spare
-        for failure in self.failures.values():
-            for stage in spare.stages:
-                stage.method.set_failure(failure)
-        return spare
+        return spare, self._spare_for
 
-    def _prepared_chain(self) -> FallbackChain:
-        chain = self._make_chain()
-        self._warm(chain)
-        return chain
+    @property
+    def spare_due(self) -> bool:
+        """Whether the next run's chain needs work (:meth:`advance_spare`): none is ready, or the one ready was
+        prepared for other failures than those in force."""
+        return self._make_chain is not None and (self._spare is None or self._spare_for != self.failures)
 
     @property
     def has_spare(self) -> bool:
-        """Whether the next run's chain is ready (always, without a chain maker: a new run resets the chain)."""
-        return self._make_chain is None or self._spare is not None
+        """Whether the next run's chain is ready for the failures in force (always, without a chain maker)."""
+        return not self.spare_due
+
+    def advance_spare(self) -> None:
+        """One piece of the next run's chain, each a few milliseconds (at 50 Hz the daemon runs one after an
+        answer, in the time left before the next demand): make it; warm it up on the trim demand with the
+        failures in force; restart it, prepared for them. A spare prepared for failures that have changed since
+        is prepared again (one piece: the changes reported, a restart)."""
+        if not self.spare_due:
+            return
+        if self._spare is not None:
+            self._spare_for = self._prepare_for_failures(self._spare, self._spare_for)
+        else:
+            self._advance_pieces()
+
+    def _advance_pieces(self) -> None:
+        if self._spare_pieces is None:
+            self._spare_pieces = self._pieces_of_spare()
+        try:
+            next(self._spare_pieces)
+        except StopIteration:
+            self._spare_pieces = None
+
+    def _pieces_of_spare(self) -> Iterator[None]:
+        """The spare made, a piece per ``next``; the last one sets it as the spare, with the failures it was
+        prepared for."""
+        chain = self._make_chain()
+        yield
+        failures = self._report_changes(chain, {})
+        self._warm_step(chain)
+        yield
+        self._restart(chain)
+        self._spare, self._spare_for = chain, failures
+
+    def _report_changes(self, chain: FallbackChain, prepared_for: dict[int, Failure]) -> dict[int, Failure]:
+        """The failures in force (returned) that differ from ``prepared_for`` reported to each stage of ``chain``."""
+        failures = dict(self.failures)
+        for surface in set(prepared_for) | set(failures):
+            if prepared_for.get(surface) != failures.get(surface):
+                failure = failures.get(surface, Failure(surface, FailureKind.NONE))
+                for stage in chain.stages:
+                    stage.method.set_failure(failure)
+        return failures
+
+    def _prepare_for_failures(self, chain: FallbackChain, prepared_for: dict[int, Failure]) -> dict[int, Failure]:
+        """Bring a chain prepared for the failures ``prepared_for`` to the state of one prepared for those in force
+        (which it returns): the changed reports, then a restart."""
+        failures = self._report_changes(chain, prepared_for)
+        self._restart(chain)
+        return failures
 
     def make_spare(self) -> None:
-        """Make and set up the next run's chain now, in idle time (the daemon's watchdog calls it outside the step
-        lock whenever a run has taken the last one), so that the first demand of the next run pays no set-up."""
-        if self._make_chain is not None and self._spare is None:
-            self._spare = self._prepared_chain()
+        """Make and set up the next run's chain now, whole (in idle time: before the first demand, or between
+        runs), so that the first demand of the next run pays no set-up."""
+        while self.spare_due:
+            self.advance_spare()
 
     def new_chain(self) -> FallbackChain:
         """A chain as this monitor makes one for a run (not set up): ValueError without a chain maker."""
@@ -334,16 +388,27 @@ class StepMonitor:
         """Warm the chain (:meth:`_warm`) and start with a clean slate: the first real demand finds the code paths,
         caches and libraries warm (the first ever step costs ~5 ms more) and the solvers set up."""
         self._warm(self.chain)
+        self._chain_for = dict(self.failures)
         self.run_id, self.last_sequence, self._fresh, self.last_answered_s, self.refusing_s = None, None, True, None, 0.0
         self.counters = Counters()
 
     def _warm(self, chain: FallbackChain) -> None:
-        """One step of each stage on the vehicle's own trim demand, a reset, and the solvers set up: every run
-        starts from this same state."""
+        """:meth:`_warm_step`, then :meth:`_restart`: every run starts from this same state."""
+        self._warm_step(chain)
+        self._restart(chain)
+
+    def _warm_step(self, chain: FallbackChain) -> None:
+        """One step of each stage on the vehicle's own trim demand (the code paths and caches warmed)."""
         g = self.vehicle.effectiveness()
         demand = Demand(y_des=g @ self.vehicle.preferred_rad, effectiveness=g)
         for stage in chain.stages:
             stage.method.step(demand)
+
+    @staticmethod
+    def _restart(chain: FallbackChain) -> None:
+        """Each stage reset and prepared: the solvers set up, MPCA's matrices written for the vehicle's nominal G
+        and the failures in force (a run's first step notes its own G as a refresh, as any later step does)."""
+        for stage in chain.stages:
             stage.method.reset()
             stage.method.prepare()
 

@@ -54,6 +54,34 @@ def idle_share(before: tuple[int, int], after: tuple[int, int]) -> float:
     return 1.0 if total <= 0 else (after[0] - before[0]) / total
 
 
+class MachineLoad:
+    """Whether the machine is busy: its CPUs idle less than :data:`IDLE_SHARE_MIN` of the last second (/proc/stat,
+    read at most once a second by :meth:`sample`). On busy CPUs, work between two demands (a rehearsal, a piece
+    of the next run's chain) does more harm than good: preempted while it holds the step lock and the interpreter
+    lock, it holds up the next demand until the scheduler runs it again (up to a tick, 4 ms here); beside 2
+    burners on 2 CPUs the real-time p99 with rehearsals was worse by 1.3 ms on average over six pairs of flights.
+    Until a second has been measured it counts as busy; where /proc/stat cannot be read, as idle."""
+
+    def __init__(self):
+        self.busy = True
+        self._last: tuple[float, tuple[int, int]] | None = None   # (perf_counter, cpu_times) of the last sample
+
+    def sample(self) -> None:
+        now = time.perf_counter()
+        last = self._last
+        if last is not None and now - last[0] < CPU_SAMPLE_S:
+            return
+        try:
+            with open(PROC_STAT) as stat:
+                sample = cpu_times(stat.read())
+        except (OSError, ValueError, IndexError):
+            self.busy = False
+            return
+        if last is not None:
+            self.busy = idle_share(last[1], sample) < IDLE_SHARE_MIN
+        self._last = (now, sample)
+
+
 class ArrivalForecast:
     """When the next demand of one real-time run is due, from its recent (sequence, arrival) pairs."""
 
@@ -85,8 +113,9 @@ class ShadowMonitor(StepMonitor):
     (what a rehearsal computes is thrown away, and a fresh chain would be set up, milliseconds of work that holds
     the interpreter lock, just before a demand)."""
 
-    def _take_spare(self):
-        return self.chain
+    def _new_run(self, run_id: int) -> None:
+        self.run_id, self.last_sequence, self._fresh = run_id, None, False
+        self.last_command = self.vehicle.preferred_rad.copy()
 
     def refuses_run(self, run_id: int, now_s: float) -> bool:
         return False
@@ -96,17 +125,16 @@ class Rehearsal:
     """The rehearsal thread of one daemon: :meth:`noted` after each answered real-time demand (under the step
     lock), :meth:`start` / :meth:`stop` with the daemon."""
 
-    def __init__(self, monitor: StepMonitor, lock: threading.Lock, waiting, lead_s: float = REHEARSAL_LEAD_S,
-                 period_s: float = SAMPLE_PERIOD_S):
+    def __init__(self, monitor: StepMonitor, lock: threading.Lock, waiting, load: MachineLoad,
+                 lead_s: float = REHEARSAL_LEAD_S, period_s: float = SAMPLE_PERIOD_S):
         """``monitor``: the live one (its failures are mirrored); ``lock``: the step lock; ``waiting()``: whether
-        a demand is waiting for that lock (a rehearsal gives way between its stages)."""
-        self.live, self.lock, self.waiting, self.lead_s = monitor, lock, waiting, lead_s
+        a demand is waiting for that lock (a rehearsal gives way between its stages); ``load``: the machine's, as
+        the daemon's watchdog samples it (no rehearsal while it is busy)."""
+        self.live, self.lock, self.waiting, self.load, self.lead_s = monitor, lock, waiting, load, lead_s
         self.shadow = PacketServer(ShadowMonitor(monitor.vehicle, monitor.new_chain(), monitor.budget_s))
         self.shadow.log = RateLimitedLog(_SILENT)   # its rejections are the live server's, already logged
         self.forecast = ArrivalForecast(period_s)
         self.rehearsed = self.dropped = self.busy_skips = 0
-        self.machine_busy = False   # the CPUs were idle less than IDLE_SHARE_MIN of the last second
-        self._cpu: tuple[float, tuple[int, int]] | None = None
         self._last: bytes | None = None
         self._noted = threading.Event()
         self._stop = threading.Event()
@@ -143,8 +171,7 @@ class Rehearsal:
                 due, data, sequence = self.forecast.next_s(), self._last, self.forecast.sequence
             if due is None or data is None:
                 continue
-            self._sample_cpus()
-            if self.machine_busy:
+            if self.load.busy:
                 self.busy_skips += 1
                 continue
             delay = due - self.lead_s - time.perf_counter()
@@ -157,30 +184,7 @@ class Rehearsal:
             if self.forecast.sequence != sequence or time.perf_counter() > due - self.lead_s + LATE_SLACK_S:
                 self.dropped += 1   # the next demand came first, or this thread woke too late to finish before it
                 continue
-            if not self.live.has_spare:
-                # a new run took the spare and the next is being set up: that work holds the interpreter lock for
-                # milliseconds at a time, and a rehearsal slowed by it would hold the step lock when the demand comes
-                self.dropped += 1
-                continue
             self._rehearse(data)
-
-    def _sample_cpus(self) -> None:
-        """Once a second, whether the machine is busy (:data:`IDLE_SHARE_MIN`). On busy CPUs a rehearsal does more
-        harm than good: preempted while it holds the step lock and the interpreter lock, it holds up the demand
-        until the scheduler runs it again (up to a tick, 4 ms here); beside 2 burners on 2 CPUs the real-time p99
-        was worse by 1.3 ms on average over six pairs of flights.
-        Where /proc/stat cannot be read, the machine counts as idle."""
-        now = time.perf_counter()
-        if self._cpu is not None and now - self._cpu[0] < CPU_SAMPLE_S:
-            return
-        try:
-            with open(PROC_STAT) as stat:
-                sample = cpu_times(stat.read())
-        except (OSError, ValueError, IndexError):
-            return
-        if self._cpu is not None:
-            self.machine_busy = idle_share(self._cpu[1], sample) < IDLE_SHARE_MIN
-        self._cpu = (now, sample)
 
     def _rehearse(self, data: bytes) -> None:
         """``data`` through the shadow server (decode, allocate, encode, the next step's preparation), with the

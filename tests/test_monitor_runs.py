@@ -8,6 +8,8 @@ from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind,
 from mpca.schemas.vehicle import load_vehicle
 from mpca.service.monitor import STALE_PERIODS, FallbackChain, StepMonitor
 
+from .conftest import wait_until
+
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
 LOCK = Failure(surface=2, kind=FailureKind.LOCKED, position_rad=np.radians(-1.5))
@@ -71,6 +73,61 @@ def test_failures_in_force_carry_over_to_the_next_run():
     second = fly(monitor, run_id=2)
     assert monitor.failure_mask == 1 << 2
     assert np.all(np.abs(second[:, 2] - LOCK.position_rad) <= np.radians(0.05) + 1e-12)
+
+
+def test_a_runs_first_demand_derives_no_matrices():
+    monitor = monitor_with_clock()
+    fly(monitor, run_id=1)
+    monitor.set_failure(LOCK)
+    monitor.make_spare()                           # prepared for the lock
+    mpca = monitor._spare.stages[0].method
+    configured = mpca._configured                  # the nominal G's matrices, with the lock
+    assert configured is not None and configured["failures"] == mpca.state.failures
+    y = 1.05 * G @ np.radians([2, -1, 3, 0, 1, 5])   # G 5 % off the nominal one: a refresh, written after the answer
+    demand = Demand(y_des=y, effectiveness=1.05 * G, preview=np.tile(y, (10, 1)), sequence=0)
+    first = monitor.step(demand, 2, 0, arrival_s=monitor.clock.tick(), lockstep=True, failure_mask=1 << 2)
+    assert monitor.chain.stages[0].method is mpca and first.method is Method.MPCA
+    assert mpca._configured is configured and mpca._refresh_due is not None
+    monitor.prepare_next()                         # once the answer is out
+    assert mpca._configured is not configured and mpca._refresh_due is None
+
+
+def test_a_run_starts_from_the_same_state_whatever_was_ready_for_its_failures():
+    """The spare prepared for the lock, one prepared before the lock was reported (prepared again when the run
+    takes it, or in a piece before), and the chain warmed up at start: the same commands bit for bit."""
+    def second_run(spare_before_the_lock: bool, prepared_again: bool = False, first_run: bool = True):
+        monitor = monitor_with_clock()
+        if first_run:
+            fly(monitor, run_id=1)
+        if spare_before_the_lock:
+            monitor.make_spare()
+        monitor.set_failure(LOCK)
+        assert monitor.spare_due
+        if prepared_again:
+            monitor.advance_spare()                # one piece: the spare prepared again for the lock
+            assert not monitor.spare_due
+        elif not spare_before_the_lock:
+            monitor.make_spare()
+        return fly(monitor, run_id=2, failure_mask=1 << 2)
+
+    expected = second_run(spare_before_the_lock=False)
+    np.testing.assert_array_equal(second_run(spare_before_the_lock=True), expected)
+    np.testing.assert_array_equal(second_run(spare_before_the_lock=True, prepared_again=True), expected)
+    np.testing.assert_array_equal(second_run(spare_before_the_lock=False, first_run=False), expected)
+
+
+def test_the_spare_is_made_in_pieces_and_taken_finished_when_a_run_comes_first():
+    monitor = monitor_with_clock()
+    fly(monitor, run_id=1)
+    pieces = 0
+    while monitor.spare_due:
+        monitor.advance_spare()
+        pieces += 1
+    assert pieces == 3
+    made = fly(monitor, run_id=2)
+    monitor.advance_spare()                        # one piece of three
+    assert monitor.spare_due
+    np.testing.assert_array_equal(fly(monitor, run_id=3), made)   # the run finished it and took it
 
 
 def test_without_a_chain_maker_a_new_run_resets_the_same_chain():
@@ -187,10 +244,10 @@ def test_the_daemon_reclaims_cyclic_garbage_that_outlived_a_young_collection():
         held.me = held                                  # a cycle, alive through the first young pass
         gone = weakref.ref(held)
         for _ in range(GC_EVERY_STEPS):
-            daemon._after_step(None)
+            daemon._after_step(None, 0.0)
         del held
         for _ in range(GC_EVERY_STEPS * GC_OLDER_EVERY ** 2):
-            daemon._after_step(None)
+            daemon._after_step(None, 0.0)
         assert gone() is None
     finally:
         daemon.stop()
@@ -216,9 +273,10 @@ def test_recent_samples_keep_the_last_rows_and_give_numpys_percentiles():
 
 
 def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
-    """A run that takes the spare chain gets the next one made by the watchdog in idle time, while it is still
-    active, so a run that starts the moment it goes stale finds a chain ready (made only on going stale, it was
-    still being set up then, and that run's first step paid for it)."""
+    """On an idle machine, a real-time run that takes the spare chain gets the next one made while it is still
+    active, a piece after an answer (so a run that starts the moment it goes stale finds a chain ready), and
+    prepared again after a failure report. On a busy one, no piece runs between demands: the watchdog prepares
+    the spare once the run has gone stale."""
     import time
 
     from mpca.schemas import wire
@@ -226,6 +284,8 @@ def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
 
     monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
     daemon = AllocatorDaemon(monitor)
+    daemon.load.sample = lambda: None              # the machine as the test says, not as /proc/stat does
+    daemon.load.busy = False
     flown = list(demands(600))
 
     def send(run_id: int, k: int) -> None:
@@ -247,6 +307,22 @@ def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
             send(2, k)
             k += 1
         assert monitor.has_spare and monitor.active_run(time.perf_counter()) == 2
+        daemon.run(lambda: monitor.set_failure(LOCK))
+        assert monitor.spare_due                       # prepared for no failure
+        while not monitor.has_spare and k < len(flown):
+            time.sleep(0.02)
+            send(2, k)
+            k += 1
+        assert monitor._spare_for == {LOCK.surface: LOCK} and monitor.active_run(time.perf_counter()) == 2
+        daemon.load.busy = True
+        daemon.run(lambda: monitor.set_failure(Failure(LOCK.surface, FailureKind.NONE)))
+        for _ in range(5):
+            time.sleep(0.02)
+            send(2, k)
+            k += 1
+        assert monitor.spare_due                       # no piece between demands on a busy machine
+        assert wait_until(lambda: monitor.has_spare, 2.0)   # the run goes stale: the watchdog prepares it again
+        assert monitor.active_run(time.perf_counter()) is None and monitor._spare_for == {}
     finally:
         daemon.stop()
         import gc

@@ -103,6 +103,8 @@ def test_the_rehearsal_thread_rehearses_a_paced_real_time_run():
     """25 demands 20 ms apart through a started daemon: the thread rehearses before the next one is due (it drops
     one only when it wakes too late, so at least some are rehearsed), and every demand is answered."""
     target = AllocatorDaemon(StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE)))
+    target.load.sample = lambda: None              # an idle machine, whatever else runs beside the test
+    target.load.busy = False
     target.start([])
     try:
         start = time.perf_counter()
@@ -152,12 +154,17 @@ def test_the_machines_idle_share_comes_from_proc_stat():
 
 def test_no_rehearsal_while_the_machine_is_busy(tmp_path, monkeypatch):
     """Busy CPUs (idle less than a quarter of the last second): the rehearsal thread skips; idle again: it
-    rehearses again. The machine is read from /proc/stat (here a file the test writes)."""
+    rehearses again. The machine is read from /proc/stat (here a file the test writes); until a second has been
+    measured it counts as busy, and where the file cannot be read as idle."""
     stat = tmp_path / "stat"
     monkeypatch.setattr(rehearsal_module, "PROC_STAT", str(stat))
     rehearsal = daemon(True).rehearsal
-    for user, idle, busy in ((0, 0, False), (100, 10, True), (110, 100, False)):
+    load = rehearsal.load
+    for user, idle, busy in ((0, 0, True), (100, 10, True), (110, 100, False), (200, 110, True)):
         stat.write_text(f"cpu  {user} 0 0 {idle} 0 0 0 0 0 0\n")
-        rehearsal._sample_cpus()
-        assert rehearsal.machine_busy is busy
-        rehearsal._cpu = (rehearsal._cpu[0] - rehearsal_module.CPU_SAMPLE_S, rehearsal._cpu[1])   # a second on
+        load.sample()
+        assert load.busy is busy
+        load._last = (load._last[0] - rehearsal_module.CPU_SAMPLE_S, load._last[1])   # a second on
+    stat.unlink()
+    load.sample()
+    assert load.busy is False

@@ -96,14 +96,21 @@ class MPCA:
         self.last_target = self.last_tracking = None  # the last usable QPSolutions, for diagnostics
 
     def prepare(self) -> None:
-        """Do now what the next step would otherwise pay: set both solvers up on the QPs as they stand (the
-        deadline monitor's warm-up) and write a refresh of G that the last step noted (the daemon, once each
-        answer is out)."""
+        """Do now what the next step would otherwise pay: when nothing is configured (after a reset), configure the
+        QPs for the vehicle's nominal G and the failures in force, so that a run's first step notes its own G as a
+        refresh like any later step (written once its answer is out) instead of deriving every matrix before it;
+        set both solvers up on the QPs as they stand (the deadline monitor's warm-up); and write a refresh of G
+        that the last step noted (the daemon, once each answer is out)."""
+        if self._configured is None:
+            v = self.vehicle
+            self._configure(*self._failed_model(v.effectiveness(), self.state.state_estimate[:v.m]))
         if self._refresh_due is not None:
             self._write_matrices(*self._refresh_due)
         if not self._solvers_set_up:   # once per pair of back ends (each sets up only once anyway)
-            self.target_solver.prepare(self.target.qp)
-            self.tracking_solver.prepare(self.tracking.qp)
+            # on the QPs with q = 0: OSQP scales the cost by q, and a set-up on the q the last step left would
+            # make a run's numbers depend on what came before it
+            self.target_solver.prepare(replace(self.target.qp, q=np.zeros(self.target.qp.n)))
+            self.tracking_solver.prepare(replace(self.tracking.qp, q=np.zeros(self.tracking.qp.n)))
             self._solvers_set_up = True
 
     def follow(self, command_rad: np.ndarray) -> None:
