@@ -38,8 +38,8 @@ class AllocatorDaemon:
 
     A transport (``ZenohTransport``, ``MavlinkEndpoint``) calls :meth:`serve_demand` from the thread that received
     the packet, with a ``reply(outcome, packet)`` callable: the step runs right there and the answer goes back before the
-    call returns, so no thread has to be woken between arrival and answer. Anything else that touches the
-    allocators (a failure report, a command) goes through :meth:`run`. One lock orders them: a failure reported
+    call returns, so no thread has to be woken between arrival and answer. A failure report goes through
+    :meth:`failure`, anything else that touches the allocators (a command) through :meth:`run`. One lock orders them: a failure reported
     before a demand applies to it. A watchdog thread publishes the 5 Hz status and, with no demand for
     ``STALE_PERIODS`` periods, holds the last command and publishes it flagged STALE once a period.
 
@@ -88,9 +88,20 @@ class AllocatorDaemon:
             self._after_step(outcome, arrival_s)
 
     def run(self, call):
-        """``call()`` under the step lock (failure reports, commands), and its result."""
+        """``call()`` under the step lock (commands, inputs refused and counted), and its result."""
         with self._lock:
             return call()
+
+    def failure(self, data: bytes, confirm) -> None:
+        """A failure packet, applied under the step lock, then ``confirm(status packet)`` at once: its failure mask
+        confirms the reconfiguration (a lockstep simulator waits for it, so failures and demands stay in order
+        across the two topics). Between runs the next run's chain is prepared for the report first: a client's
+        first demand comes right behind the confirmation."""
+        with self._lock:
+            self.server.failure(data)
+            if self.monitor.active_run(time.perf_counter()) is None:
+                self.monitor.make_spare()
+            confirm(self.server.status_packet())
 
     def _after_step(self, outcome, arrival_s: float) -> None:
         """What may wait until the answer is out: the allocators' preparation for the next step (a refresh of

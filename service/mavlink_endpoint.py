@@ -275,7 +275,7 @@ class MavlinkEndpoint:
                     self._ack(message, mav.MAV_RESULT_DENIED, peer)
                 return
             if kind == wire.PacketKind.FAILURE:
-                self.daemon.run(lambda: (server.failure(data), self._broadcast(server.status_packet())))
+                self.daemon.failure(data, self._broadcast)
             for message in commands:
                 self.daemon.run(lambda: self._command(message, peer))
         # other standard messages (a ground tool's HEARTBEAT, commands for other components) are heard and ignored

@@ -12,9 +12,12 @@ caches stay warm).
 :class:`ArrivalForecast` (pure) says when the next demand is due: a real-time client sends sequence k at
 t0 + k·period on its own clock, and the transit only ever adds delay, so the earliest recent arrival less its
 sequence's share gives t0. :class:`Rehearsal` is the thread that sleeps until ``lead_s`` before that time and
-rehearses under the step lock, giving way at once to a demand that is waiting for the lock. It does not rehearse
-while the machine is busy (:func:`idle_share` of /proc/stat): on CPUs that other processes keep busy, the step's
-caches are not the bottleneck, and a rehearsal preempted while it holds the step lock would hold the demand up.
+rehearses under the step lock, giving way at once to a demand that is waiting for the lock; when the live failures
+have changed since the shadow's last rehearsal it rehearses at once, right after the answer, since the shadow then
+reconfigures (milliseconds: just before the next demand, that held the demand up by 2.7 ms). It does not rehearse
+while the machine is busy (:class:`MachineLoad`, which the daemon's watchdog samples from /proc/stat): on CPUs that
+other processes keep busy, the step's caches are not the bottleneck, and a rehearsal preempted while it holds the
+step lock would hold the demand up.
 """
 from __future__ import annotations
 
@@ -169,10 +172,16 @@ class Rehearsal:
             self._noted.clear()
             with self.lock:   # what the forecast and the last demand are now, read together
                 due, data, sequence = self.forecast.next_s(), self._last, self.forecast.sequence
+                new_failures = self.live.failures != self.shadow.monitor.failures
             if due is None or data is None:
                 continue
             if self.load.busy:
                 self.busy_skips += 1
+                continue
+            if new_failures:
+                # the shadow reconfigures for them in this rehearsal (milliseconds): now, right after the answer,
+                # with the period ahead of it, not just before the next demand
+                self._rehearse(data)
                 continue
             delay = due - self.lead_s - time.perf_counter()
             if delay <= 0:   # already too close to the next demand

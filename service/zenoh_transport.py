@@ -51,15 +51,7 @@ class ZenohTransport:
         self.daemon.serve_demand(sample.payload.to_bytes(), arrival_s, self.publish_commands)
 
     def _on_failure(self, sample) -> None:
-        data = sample.payload.to_bytes()
-
-        def apply() -> None:
-            """Apply, then publish a status at once: its failure mask confirms the reconfiguration (a lockstep
-            simulator waits for it, so failures and demands stay in order across the two topics)."""
-            self.daemon.server.failure(data)
-            self.publish_status(self.daemon.server.status_packet())
-
-        self.daemon.run(apply)
+        self.daemon.failure(sample.payload.to_bytes(), self.publish_status)
 
     def _on_config_query(self, query) -> None:
         query.reply(keys.config(self.vehicle_id), json.dumps(self.config_json))

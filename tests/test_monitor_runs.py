@@ -254,6 +254,32 @@ def test_the_daemon_reclaims_cyclic_garbage_that_outlived_a_young_collection():
         gc.unfreeze()
 
 
+def test_a_failure_reported_between_runs_is_prepared_for_before_it_is_confirmed():
+    """The status that confirms a report goes out after the spare is prepared for it: a lockstep client's first
+    demand comes right behind it. During a run the report is confirmed at once, the spare left for later."""
+    import time
+
+    from mpca.schemas import wire
+    from mpca.service.daemon import AllocatorDaemon
+
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    daemon = AllocatorDaemon(monitor, rehearsal_lead_s=None)
+    monitor.warm_up()
+    monitor.make_spare()
+    confirmed = []
+    daemon.failure(wire.encode_failure(LOCK, run_id=1, time_usec=0), confirmed.append)
+    assert monitor.has_spare and set(monitor._spare_for) == {LOCK.surface}   # the lock as the wire carries it
+    assert wire.decode_status(wire.parse_packet(confirmed[-1])[0]).failure_mask == 1 << 2
+    d = next(demands(1))
+    daemon.serve_demand(wire.encode_demand(d, run_id=1, sequence=0, time_usec=0, new_run=True, lockstep=True),
+                        time.perf_counter(), lambda outcome, data: None)
+    assert monitor.active_run(time.perf_counter()) == 1 and monitor.spare_due   # taken; none made in lockstep
+    monitor.make_spare()                           # as the watchdog would once the run has gone stale
+    daemon.failure(wire.encode_failure(Failure(LOCK.surface, FailureKind.NONE), run_id=1, time_usec=0),
+                   confirmed.append)
+    assert monitor.spare_due and len(confirmed) == 2
+
+
 def test_recent_samples_keep_the_last_rows_and_give_numpys_percentiles():
     """The status's ring of recent step times: the last ``keep`` rows only, and per column the percentiles
     np.percentile gives (its default, linear between the closest ranks), also before the ring is full."""

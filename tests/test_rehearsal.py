@@ -17,6 +17,8 @@ from mpca.service.monitor import STALE_PERIODS, FallbackChain, StepMonitor
 from mpca.service import rehearsal as rehearsal_module
 from mpca.service.rehearsal import ArrivalForecast, cpu_times, idle_share
 
+from .conftest import wait_until
+
 VEHICLE = load_vehicle()
 G = VEHICLE.effectiveness()
 LOCK = Failure(surface=2, kind=FailureKind.LOCKED, position_rad=np.radians(-1.5))
@@ -119,6 +121,25 @@ def test_the_rehearsal_thread_rehearses_a_paced_real_time_run():
         gc.unfreeze()
     assert counts["rehearsed"] >= 1 and counts["rehearsed"] + counts["dropped"] <= 25
     assert target.monitor.counters.answered == 25
+
+
+def test_a_rehearsal_with_new_failures_runs_right_after_the_answer():
+    """The shadow reconfigures for failures it has not seen (milliseconds): that rehearsal runs at once, not just
+    before the next demand is due (a period of 1 s here, so the usual one would wait ~1 s)."""
+    target = AllocatorDaemon(StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE)), period_s=1.0)
+    target.load.sample = lambda: None
+    target.load.busy = False
+    target.start([])
+    try:
+        target.failure(wire.encode_failure(LOCK, run_id=7, time_usec=0), lambda status: None)
+        serve(target, next(packets(1)))
+        rehearsal = target.rehearsal
+        assert wait_until(lambda: rehearsal.rehearsed == 1, 0.5)
+        assert rehearsal.shadow.monitor.failures == target.monitor.failures
+    finally:
+        target.stop()
+        import gc
+        gc.unfreeze()
 
 
 @pytest.mark.parametrize("value", ["-1", "20", "nan"])

@@ -19,7 +19,9 @@ speed drifts between two separate runs).
 
 Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configurations": [{"load", "rt_priority",
 "lockstep": {...}, "realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...},
-"wire_overhead_p50_ms"}``.
+"wire_overhead_p50_ms"}``; each flight's entry holds its percentiles, its counts (late and at which steps, lost,
+deadline misses, fallbacks), its slowest steps ([step, ms]), the allocator's stage percentiles, the rehearsals and
+the host's steal share.
 """
 from __future__ import annotations
 
@@ -49,6 +51,7 @@ MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the
 # the options both processes ran with, as the report records them
 OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "allocator_cpu", "lock_memory", "cpu_latency_us")
 BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
+SLOWEST_KEPT = 5   # the slowest steps of each flight in the JSON, [step, ms]: where the maximum comes from
 
 
 def free_port() -> int:
@@ -137,7 +140,9 @@ def fly(session, scenario, vehicle, clock: str, duration_s: float) -> dict:
         steal, s = steal_share(before, cpu_jiffies()), link.stats
         timing = next((json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.timing("bench"), timeout=5.0)
                        if r.ok is not None), {})
+        slowest = np.argsort(s.latencies_s)[::-1][:SLOWEST_KEPT]
         return percentiles(s.latencies_s) | {
+            "slowest_steps": [[int(k), round(s.latencies_s[k] * 1e3, 3)] for k in slowest],
             "late": s.late, "late_steps": list(s.late_steps), "lost": s.lost, "deadline_misses": s.deadline_misses,
             "fallbacks": s.fallbacks, "wall_s": result.wall_time_s, "allocator_stages_us": timing.get("stages", {}),
             "rehearsals": timing.get("rehearsals"), "host_steal_share": steal,
