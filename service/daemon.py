@@ -37,11 +37,12 @@ class AllocatorDaemon:
     """One vehicle's allocator service behind any number of transports.
 
     A transport (``ZenohTransport``, ``MavlinkEndpoint``) calls :meth:`serve_demand` from the thread that received
-    the packet, with a ``reply(outcome, packet)`` callable: the step runs right there and the answer goes back before the
-    call returns, so no thread has to be woken between arrival and answer. A failure report goes through
-    :meth:`failure`, anything else that touches the allocators (a command) through :meth:`run`. One lock orders them: a failure reported
-    before a demand applies to it. A watchdog thread publishes the 5 Hz status and, with no demand for
-    ``STALE_PERIODS`` periods, holds the last command and publishes it flagged STALE once a period.
+    the packet, with a ``reply(outcome, packet)`` callable: the step runs right there and the answer goes back
+    before the call returns, so no thread has to be woken between arrival and answer. A failure report goes through
+    :meth:`failure`, anything else that touches the allocators (a command) through :meth:`run`. One lock orders
+    them: a failure reported before a demand applies to it. A watchdog thread publishes the 5 Hz status and, with no
+    demand for ``STALE_PERIODS`` periods, holds the last command and publishes it flagged STALE once a period; while
+    no run is active it also finishes the next run's chain (:meth:`_finish_spare_between_runs`).
 
     The collector is frozen after the warm-up (what set-up made is never scanned again) and runs only right
     after an answer is out, a young-generation pass every ``GC_EVERY_STEPS`` steps, the middle generation with
@@ -177,15 +178,13 @@ class AllocatorDaemon:
         next_status = time.perf_counter() + STATUS_PERIOD_S
         while not self._stop.wait(self.period_s):
             self.load.sample()
-            self._finish_spare_between_runs()
-            now = time.perf_counter()
-            timing = None
-            if now >= next_status:   # the percentiles outside the step lock: a demand is not held up by them
+            with self._lock:
+                self._hold_if_stale(time.perf_counter())
+            self._finish_spare_between_runs()   # before a status can tell a client the vehicle id is free
+            if time.perf_counter() >= next_status:   # the percentiles outside the step lock: no demand waits for them
                 next_status += STATUS_PERIOD_S
                 timing = self.server.status_timing()
-            with self._lock:         # the rest under it, so statuses go out in the order of what they report
-                self._hold_if_stale(now)
-                if timing is not None:
+                with self._lock:   # the packet under it, so statuses go out in the order of what they report
                     packet = self.server.status_packet(timing)
                     for transport in self.transports:
                         transport.publish_status(packet)
