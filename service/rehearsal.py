@@ -14,7 +14,8 @@ t0 + k·period on its own clock, and the transit only ever adds delay, so the ea
 sequence's share gives t0. :class:`Rehearsal` is the thread that sleeps until ``lead_s`` before that time and
 rehearses under the step lock, giving way at once to a demand that is waiting for the lock; when the live failures
 have changed since the shadow's last rehearsal it rehearses at once, right after the answer, since the shadow then
-reconfigures (milliseconds: just before the next demand, that held the demand up by 2.7 ms). It does not rehearse
+reconfigures (milliseconds: just before the next demand, that held the demand up by 2.7-11 ms), and a rehearsal
+due just before a demand that finds new failures is dropped. It does not rehearse
 while the machine is busy (:class:`MachineLoad`, which the daemon's watchdog samples from /proc/stat): on CPUs that
 other processes keep busy, the step's caches are not the bottleneck, and a rehearsal preempted while it holds the
 step lock would hold the demand up.
@@ -181,7 +182,7 @@ class Rehearsal:
             if new_failures:
                 # the shadow reconfigures for them in this rehearsal (milliseconds): now, right after the answer,
                 # with the period ahead of it, not just before the next demand
-                self._rehearse(data)
+                self._rehearse(data, reconfigure=True)
                 continue
             delay = due - self.lead_s - time.perf_counter()
             if delay <= 0:   # already too close to the next demand
@@ -193,13 +194,20 @@ class Rehearsal:
             if self.forecast.sequence != sequence or time.perf_counter() > due - self.lead_s + LATE_SLACK_S:
                 self.dropped += 1   # the next demand came first, or this thread woke too late to finish before it
                 continue
-            self._rehearse(data)
+            self._rehearse(data, reconfigure=False)
 
-    def _rehearse(self, data: bytes) -> None:
+    def _rehearse(self, data: bytes, reconfigure: bool) -> None:
         """``data`` through the shadow server (decode, allocate, encode, the next step's preparation), with the
-        live failures; it stops between stages as soon as a demand waits for the lock."""
+        live failures; it stops between stages as soon as a demand waits for the lock. Failures reported since the
+        shadow's last rehearsal are taken on only with ``reconfigure`` (right after an answer): just before a demand
+        (a client reports a failure right before its next demand) the rehearsal is dropped instead, and the one
+        after the next answer takes them on."""
         with self.lock:
-            self._mirror_failures()
+            if self.live.failures != self.shadow.monitor.failures:
+                if not reconfigure:
+                    self.dropped += 1
+                    return
+                self._mirror_failures()
             if self.waiting():
                 self.dropped += 1
                 return

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mpca.schemas import wire
-from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind
+from mpca.schemas.contract import SAMPLE_PERIOD_S, Demand, Failure, FailureKind, StatusFlags
 from mpca.schemas.vehicle import load_vehicle
 from mpca.service import cli as daemon_cli
 from mpca.service.daemon import AllocatorDaemon
@@ -78,8 +78,12 @@ def test_rehearsals_run_on_a_shadow_with_the_live_failures_and_change_no_command
                 target.server.failure(wire.encode_failure(LOCK, run_id=7, time_usec=0))
         a, b = serve(plain, data), serve(rehearsed, data)
         assert np.array_equal(a.command_rad, b.command_rad) and np.array_equal(a.unallocated, b.unallocated)
-        assert (a.method, a.status_flags, a.iterations) == (b.method, b.status_flags, b.iterations)
-        rehearsal._rehearse(data)                 # what the thread does before the next demand
+        clock_free = ~StatusFlags.DEADLINE_MISS   # the one flag the wall clock sets (the step after the lock: ~20 ms)
+        assert (a.method, a.status_flags & clock_free, a.iterations) == (b.method, b.status_flags & clock_free,
+                                                                         b.iterations)
+        # what the thread does: right after the answer when the failures are new to the shadow, else before the
+        # next demand
+        rehearsal._rehearse(data, reconfigure=rehearsal.live.failures != rehearsal.shadow.monitor.failures)
     shadow = rehearsal.shadow.monitor
     assert rehearsal.rehearsed == 30 and shadow.counters.answered == 30
     assert shadow.failures == rehearsed.monitor.failures and set(shadow.failures) == {LOCK.surface}
@@ -90,8 +94,22 @@ def test_a_rehearsal_gives_way_to_a_waiting_demand():
     target = daemon(True)
     serve(target, next(packets(1)))
     target._waiting = True                        # a transport's thread is at the step lock
-    target.rehearsal._rehearse(target.rehearsal._last)
+    target.rehearsal._rehearse(target.rehearsal._last, reconfigure=False)
     assert target.rehearsal.dropped == 1 and target.rehearsal.shadow.monitor.counters.received == 0
+
+
+def test_a_rehearsal_just_before_a_demand_leaves_new_failures_to_the_one_after_the_answer():
+    """A client reports a failure right before its next demand: a rehearsal due then would reconfigure the shadow
+    (milliseconds) while that demand waits. It is dropped; the next one, right after the answer, takes them on."""
+    target = daemon(True)
+    rehearsal = target.rehearsal
+    data = next(packets(1))
+    serve(target, data)
+    target.server.failure(wire.encode_failure(LOCK, run_id=7, time_usec=0))
+    rehearsal._rehearse(data, reconfigure=False)
+    assert rehearsal.dropped == 1 and rehearsal.shadow.monitor.failures == {}
+    rehearsal._rehearse(data, reconfigure=True)
+    assert rehearsal.rehearsed == 1 and rehearsal.shadow.monitor.failures == target.monitor.failures
 
 
 def test_lockstep_demands_are_never_rehearsed():
@@ -159,7 +177,7 @@ def test_the_shadow_keeps_its_one_chain_through_new_runs():
         time.sleep(STALE_PERIODS * SAMPLE_PERIOD_S * 1.2)   # the last run has gone stale: the next may start
         for data in packets(3, run_id=run_id):
             serve(target, data)
-            rehearsal._rehearse(data)
+            rehearsal._rehearse(data, reconfigure=False)
     assert rehearsal.shadow.monitor.chain is chain and rehearsal.shadow.monitor.counters.answered == 9
     assert (chain.primary.target_solver, chain.primary.tracking_solver) == solvers
     assert target.monitor.chain is not chain
