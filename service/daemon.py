@@ -30,7 +30,6 @@ log = logging.getLogger("mpca.allocator")
 STATUS_PERIOD_S = 0.2      # allocator status at 5 Hz
 GC_EVERY_STEPS = 50        # a young-generation collection after the answer, every this many steps
 GC_OLDER_EVERY = 10        # every this many of those, the next generation too (a full one after 100 young ones)
-SPARE_ROOM_S = 0.015       # a piece of the next run's chain runs after an answer only this long before the next demand
 
 
 class AllocatorDaemon:
@@ -59,7 +58,7 @@ class AllocatorDaemon:
         self.transports: list = []
         self._lock = threading.Lock()
         self._waiting = False   # a demand waits for the step lock: a rehearsal holding it gives way
-        self.load = MachineLoad()   # busy CPUs: no rehearsal, and the next run's chain is made between runs
+        self.load = MachineLoad()   # busy CPUs: no rehearsal
         self.rehearsal = None if rehearsal_lead_s is None else Rehearsal(
             monitor, self._lock, lambda: self._waiting, self.load, rehearsal_lead_s, period_s)
         self._stop = threading.Event()
@@ -86,7 +85,7 @@ class AllocatorDaemon:
                 server.stages.add(arrival_s, server.decoded_s, answered, encoded, time.perf_counter())
                 if self.rehearsal is not None and not server.last_packet.lockstep:
                     self.rehearsal.noted(data, outcome.run_id, outcome.sequence, arrival_s)
-            self._after_step(outcome, arrival_s)
+            self._after_step(outcome)
 
     def run(self, call):
         """``call()`` under the step lock (commands, inputs refused and counted), and its result."""
@@ -104,30 +103,19 @@ class AllocatorDaemon:
                 self.monitor.make_spare()
             confirm(self.server.status_packet())
 
-    def _after_step(self, outcome, arrival_s: float) -> None:
+    def _after_step(self, outcome) -> None:
         """What may wait until the answer is out: the allocators' preparation for the next step (a refresh of
-        G), the telemetry row, a piece of the next run's chain while one is due (:meth:`_spare_piece_fits`) and,
-        now and then, a young collection."""
+        G), the telemetry row and, now and then, a young collection."""
         if outcome is not None:
             self.monitor.prepare_next()
             if self.telemetry is not None:
                 self._log_step(outcome)
-            if self.monitor.spare_due and self._spare_piece_fits(arrival_s):
-                self.monitor.advance_spare()
         self._steps_since_gc += 1
         if self._steps_since_gc >= GC_EVERY_STEPS:
             self._collections += 1
             older = self._collections % GC_OLDER_EVERY == 0
             gc.collect(2 if older and self._collections % GC_OLDER_EVERY ** 2 == 0 else 1 if older else 0)
             self._steps_since_gc = 0
-
-    def _spare_piece_fits(self, arrival_s: float) -> bool:
-        """Whether a piece of the next run's chain (5-20 ms of work here) may run now, after a real-time answer,
-        on an idle machine, with ``SPARE_ROOM_S`` left before the next demand is due (a period after this one).
-        Otherwise the watchdog makes it once the run has gone stale: a lockstep demand comes as soon as the last
-        is answered, and on busy CPUs a piece that is preempted spills into the next demand."""
-        return not (self.server.last_packet.lockstep or self.load.busy) and \
-            arrival_s + self.period_s - time.perf_counter() > SPARE_ROOM_S
 
     def timing(self) -> dict:
         """The recent steps' stage percentiles (µs) and the monitor's compute percentiles: the timing query."""
@@ -190,9 +178,11 @@ class AllocatorDaemon:
                         transport.publish_status(packet)
 
     def _finish_spare_between_runs(self) -> None:
-        """While no run is active, the rest of the next run's chain, a piece at a time under the step lock: done
-        before the status that tells a client the vehicle id is free (a failure reported in the last run leaves
-        the spare made during it to be prepared again for it)."""
+        """While no run is active, the next run's chain, a piece at a time under the step lock: made (a run has
+        taken the last one) or prepared again (a failure was reported during the run), before the status that tells
+        a client the vehicle id is free. Never while a run is active: a piece takes 4-18 ms here at idle, 10-33 beside
+        busy processes, and Python cannot stop it when the next demand comes (run after real-time answers beside 2
+        burners, pieces made the 2nd-5th demands of three runs in eight late)."""
         while self.monitor.spare_due and self.monitor.active_run(time.perf_counter()) is None \
                 and not self._stop.is_set():
             with self._lock:

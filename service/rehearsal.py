@@ -60,11 +60,11 @@ def idle_share(before: tuple[int, int], after: tuple[int, int]) -> float:
 
 class MachineLoad:
     """Whether the machine is busy: its CPUs idle less than :data:`IDLE_SHARE_MIN` of the last second (/proc/stat,
-    read at most once a second by :meth:`sample`). On busy CPUs, work between two demands (a rehearsal, a piece
-    of the next run's chain) does more harm than good: preempted while it holds the step lock and the interpreter
-    lock, it holds up the next demand until the scheduler runs it again (up to a tick, 4 ms here); beside 2
-    burners on 2 CPUs the real-time p99 with rehearsals was worse by 1.3 ms on average over six pairs of flights.
-    Until a second has been measured it counts as busy; where /proc/stat cannot be read, as idle."""
+    read at most once a second by :meth:`sample`, which the daemon's watchdog calls). On busy CPUs, a rehearsal
+    between two demands does more harm than good: preempted while it holds the step lock and the interpreter lock,
+    it holds up the next demand until the scheduler runs it again (up to a tick, 4 ms here); beside 2 burners on 2
+    CPUs the real-time p99 with rehearsals was worse by 1.3 ms on average over six pairs of flights. Until a second
+    has been measured it counts as busy; where /proc/stat cannot be read, as idle."""
 
     def __init__(self):
         self.busy = True

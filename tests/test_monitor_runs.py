@@ -244,10 +244,10 @@ def test_the_daemon_reclaims_cyclic_garbage_that_outlived_a_young_collection():
         held.me = held                                  # a cycle, alive through the first young pass
         gone = weakref.ref(held)
         for _ in range(GC_EVERY_STEPS):
-            daemon._after_step(None, 0.0)
+            daemon._after_step(None)
         del held
         for _ in range(GC_EVERY_STEPS * GC_OLDER_EVERY ** 2):
-            daemon._after_step(None, 0.0)
+            daemon._after_step(None)
         assert gone() is None
     finally:
         daemon.stop()
@@ -273,7 +273,7 @@ def test_a_failure_reported_between_runs_is_prepared_for_before_it_is_confirmed(
     d = next(demands(1))
     daemon.serve_demand(wire.encode_demand(d, run_id=1, sequence=0, time_usec=0, new_run=True, lockstep=True),
                         time.perf_counter(), lambda outcome, data: None)
-    assert monitor.active_run(time.perf_counter()) == 1 and monitor.spare_due   # taken; none made in lockstep
+    assert monitor.active_run(time.perf_counter()) == 1 and monitor.spare_due   # taken; none made during a run
     monitor.make_spare()                           # as the watchdog would once the run has gone stale
     daemon.failure(wire.encode_failure(Failure(LOCK.surface, FailureKind.NONE), run_id=1, time_usec=0),
                    confirmed.append)
@@ -298,11 +298,10 @@ def test_recent_samples_keep_the_last_rows_and_give_numpys_percentiles():
             np.testing.assert_allclose(ring.percentiles(q), np.percentile(kept, q, axis=0), rtol=0, atol=1e-15)
 
 
-def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
-    """On an idle machine, a real-time run that takes the spare chain gets the next one made while it is still
-    active, a piece after an answer (so a run that starts the moment it goes stale finds a chain ready), and
-    prepared again after a failure report. On a busy one, no piece runs between demands: the watchdog prepares
-    the spare once the run has gone stale."""
+def test_the_daemon_makes_the_next_runs_chain_between_runs():
+    """A run that takes the spare chain gets the next one made by the watchdog once it has gone stale, not while
+    it is active (a piece of that work would spill into the next demand); a failure reported during a run has the
+    spare prepared again for it, also between runs."""
     import time
 
     from mpca.schemas import wire
@@ -310,9 +309,7 @@ def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
 
     monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
     daemon = AllocatorDaemon(monitor)
-    daemon.load.sample = lambda: None              # the machine as the test says, not as /proc/stat does
-    daemon.load.busy = False
-    flown = list(demands(600))
+    flown = list(demands(60))
 
     def send(run_id: int, k: int) -> None:
         d = flown[k]
@@ -326,29 +323,20 @@ def test_the_daemon_sets_the_next_runs_chain_up_while_a_run_is_still_active():
             send(1, k)
         time.sleep(0.15)         # and goes stale
         send(2, 0)                # the second takes the spare
-        assert not monitor.has_spare
-        k = 1
-        while not monitor.has_spare and k < len(flown):   # and goes on at 50 Hz while the next one is made
+        for k in range(1, 20):   # and goes on at 50 Hz: no spare is made meanwhile
             time.sleep(0.02)
             send(2, k)
-            k += 1
-        assert monitor.has_spare and monitor.active_run(time.perf_counter()) == 2
-        daemon.run(lambda: monitor.set_failure(LOCK))
-        assert monitor.spare_due                       # prepared for no failure
-        while not monitor.has_spare and k < len(flown):
-            time.sleep(0.02)
-            send(2, k)
-            k += 1
-        assert monitor._spare_for == {LOCK.surface: LOCK} and monitor.active_run(time.perf_counter()) == 2
-        daemon.load.busy = True
-        daemon.run(lambda: monitor.set_failure(Failure(LOCK.surface, FailureKind.NONE)))
-        for _ in range(5):
-            time.sleep(0.02)
-            send(2, k)
-            k += 1
-        assert monitor.spare_due                       # no piece between demands on a busy machine
-        assert wait_until(lambda: monitor.has_spare, 2.0)   # the run goes stale: the watchdog prepares it again
+        assert monitor.spare_due and monitor.active_run(time.perf_counter()) == 2
+        assert wait_until(lambda: monitor.has_spare, 2.0)   # gone stale: the watchdog makes it
         assert monitor.active_run(time.perf_counter()) is None and monitor._spare_for == {}
+        send(3, 0)
+        daemon.failure(wire.encode_failure(LOCK, run_id=3, time_usec=0), lambda status: None)
+        for k in range(1, 10):
+            time.sleep(0.02)
+            send(3, k)
+        assert monitor.spare_due and monitor.active_run(time.perf_counter()) == 3
+        assert wait_until(lambda: monitor.has_spare, 2.0)   # prepared again for the lock once the run is over
+        assert set(monitor._spare_for) == {LOCK.surface}
     finally:
         daemon.stop()
         import gc
