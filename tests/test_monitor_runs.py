@@ -94,7 +94,8 @@ def test_a_runs_first_demand_derives_no_matrices():
 
 def test_a_run_starts_from_the_same_state_whatever_was_ready_for_its_failures():
     """The spare prepared for the lock, one prepared before the lock was reported (prepared again when the run
-    takes it, or in a piece before), and the chain warmed up at start: the same commands bit for bit."""
+    takes it, or in a piece before), and a first run after start (the chain warmed up at start, prepared for no
+    failure, gives way to the spare): the same commands bit for bit."""
     def second_run(spare_before_the_lock: bool, prepared_again: bool = False, first_run: bool = True):
         monitor = monitor_with_clock()
         if first_run:
