@@ -15,10 +15,10 @@ sequence's share gives t0. :class:`Rehearsal` is the thread that sleeps until ``
 rehearses under the step lock, giving way at once to a demand that is waiting for the lock; when the live failures
 have changed since the shadow's last rehearsal it rehearses at once, right after the answer, since the shadow then
 reconfigures (milliseconds: just before the next demand, that held the demand up by 2.7-11 ms), and a rehearsal
-due just before a demand that finds new failures is dropped. It does not rehearse
-while the machine is busy (:class:`MachineLoad`, which the daemon's watchdog samples from /proc/stat): on CPUs that
-other processes keep busy, the step's caches are not the bottleneck, and a rehearsal preempted while it holds the
-step lock would hold the demand up.
+due just before a demand that finds new failures is dropped. It does not rehearse while the machine is busy
+(:class:`MachineLoad`, which the daemon's watchdog samples from /proc/stat): on CPUs that other processes keep busy,
+the step's caches are not the bottleneck, and a rehearsal preempted while it holds the step lock would hold the
+demand up.
 """
 from __future__ import annotations
 
@@ -221,9 +221,8 @@ class Rehearsal:
     def _mirror_failures(self) -> None:
         """The live failures onto the shadow (``set_failure`` leaves a surface alone when nothing changed)."""
         live, shadow = self.live.failures, self.shadow.monitor
-        if live != shadow.failures:
-            for surface in set(live) | set(shadow.failures):
-                shadow.set_failure(live.get(surface, Failure(surface, FailureKind.NONE)))
+        for surface in set(live) | set(shadow.failures):
+            shadow.set_failure(live.get(surface, Failure(surface, FailureKind.NONE)))
 
 
 _SILENT = logging.getLogger("mpca.allocator.rehearsal")

@@ -99,11 +99,11 @@ class MPCA:
         """Do now what the next step would otherwise pay: when nothing is configured (after a reset), configure the
         QPs for the vehicle's nominal G and the failures in force, so that a run's first step notes its own G as a
         refresh like any later step (written once its answer is out) instead of deriving every matrix before it;
-        set both solvers up on the QPs as they stand (the deadline monitor's warm-up); and write a refresh of G
-        that the last step noted (the daemon, once each answer is out)."""
+        set both solvers up on the QPs' matrices and limits (the deadline monitor's warm-up); and write a refresh of
+        G that the last step noted (the daemon, once each answer is out)."""
         if self._configured is None:
             v = self.vehicle
-            self._configure(*self._failed_model(v.effectiveness(), self.state.state_estimate[:v.m]))
+            self._write_matrices(*self._failed_model(v.effectiveness(), self.state.state_estimate[:v.m]))
         if self._refresh_due is not None:
             self._write_matrices(*self._refresh_due)
         if not self._solvers_set_up:   # once per pair of back ends (each sets up only once anyway)
