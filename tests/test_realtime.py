@@ -1,7 +1,9 @@
 """The real-time deployment options (service/realtime.py), applied in a child process and read back from /proc."""
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
 import struct
 import subprocess
 import sys
@@ -12,6 +14,8 @@ import pytest
 from mpca.service import cli as daemon_cli
 from mpca.service import realtime
 from mpca.sim_client import cli as sim_cli
+
+ROOT = Path(__file__).resolve().parent.parent
 
 # In a child: apply the options, start a thread after, and report every thread's scheduling as the kernel has it.
 CHILD = """
@@ -119,3 +123,30 @@ def test_a_cpu_latency_device_that_cannot_be_written_gives_a_warning(tmp_path, m
     warning = realtime.hold_cpu_latency(0)
     assert warning is not None and warning.startswith("--cpu-latency-us 0: not applied")
     assert realtime._cpu_latency_request is held   # nothing replaced, nothing left open
+
+
+def _bench_loop():
+    spec = importlib.util.spec_from_file_location("bench_loop", ROOT / "tools" / "bench_loop.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("own_session", [True, False])
+def test_bench_burners_run_in_sessions_of_their_own_unless_asked(own_session):
+    """tools/bench_loop.py's load: each burner leads a session of its own (so where the kernel schedules sessions
+    as groups, autogroup, each is a group of its own), or shares this one with --one-session. Stopped by pid."""
+    burners = _bench_loop().start_burners(2, 30.0, own_session)
+    try:
+        sessions = [os.getsid(p.pid) for p in burners]
+        if own_session:
+            assert sessions == [p.pid for p in burners]
+        else:
+            assert sessions == [os.getsid(0)] * 2
+        for p in burners:
+            assert p.poll() is None   # burning until stopped
+    finally:
+        for p in burners:
+            p.terminate()
+        for p in burners:
+            p.wait(10)
