@@ -1,7 +1,7 @@
 """The allocator daemon (``docs/design.md`` §5-§7): a :class:`~mpca.service.packets.PacketServer` behind any number
 of transports (``zenoh_transport``, ``mavlink_endpoint``).
 
-A transport's receiving thread runs the step itself (:meth:`AllocatorDaemon.serve_demand`) under one lock that also
+A transport's callback runs the step itself (:meth:`AllocatorDaemon.serve_demand`) under one lock that also
 orders failure reports and commands; a watchdog thread publishes the status to every transport at 5 Hz and, when
 the active run's demands stop for 5 periods, holds the last command and publishes it flagged STALE each period
 (the percentiles of the recent steps it reports are taken outside the step lock). A rehearsal thread
@@ -35,9 +35,10 @@ GC_OLDER_EVERY = 10        # every this many of those, the next generation too (
 class AllocatorDaemon:
     """One vehicle's allocator service behind any number of transports.
 
-    A transport (``ZenohTransport``, ``MavlinkEndpoint``) calls :meth:`serve_demand` from the thread that received
-    the packet, with a ``reply(outcome, packet)`` callable: the step runs right there and the answer goes back
-    before the call returns, so no thread has to be woken between arrival and answer. A failure report goes through
+    A transport (``ZenohTransport``, ``MavlinkEndpoint``) calls :meth:`serve_demand` from the thread it delivers
+    the packet on (zenoh-python's callback thread, the endpoint's receiving thread), with a ``reply(outcome,
+    packet)`` callable: the step runs right there and the answer goes back before the call returns, so no thread of
+    the daemon's own has to be woken between arrival and answer. A failure report goes through
     :meth:`failure`, anything else that touches the allocators (a command) through :meth:`run`. One lock orders
     them: a failure reported before a demand applies to it. A watchdog thread publishes the 5 Hz status and, with no
     demand for ``STALE_PERIODS`` periods, holds the last command and publishes it flagged STALE once a period; while
