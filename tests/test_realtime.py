@@ -40,7 +40,7 @@ print(json.dumps({"warnings": warnings, "threads": threads, "late": late.native_
 
 def threads_after(slice_us: int, before_us: int = 0) -> dict:
     out = subprocess.run([sys.executable, "-c", CHILD, str(before_us), str(slice_us)], capture_output=True,
-                         text=True, timeout=60, check=True, cwd=Path(__file__).resolve().parent.parent)
+                         text=True, timeout=60, check=True, cwd=ROOT)
     return json.loads(out.stdout)
 
 
@@ -111,7 +111,7 @@ def test_the_cpu_latency_is_held_while_the_process_runs_a_second_request_replace
     if before <= 7:
         pytest.skip(f"another process holds the CPUs within {before} us already")
     out = subprocess.run([sys.executable, "-c", CPU_LATENCY_CHILD, "7", "50"], capture_output=True, text=True,
-                         timeout=60, check=True, cwd=Path(__file__).resolve().parent.parent)
+                         timeout=60, check=True, cwd=ROOT)
     got = json.loads(out.stdout)
     assert got == {"warnings": [], "held": [min(before, 7), min(before, 50)]}
     assert kernel_cpu_latency_us() == before
