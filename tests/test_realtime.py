@@ -132,14 +132,14 @@ def _bench_loop():
     return module
 
 
-@pytest.mark.parametrize("own_session", [True, False])
-def test_bench_burners_run_in_sessions_of_their_own_unless_asked(own_session):
+@pytest.mark.parametrize("own_sessions", [True, False])
+def test_bench_burners_run_in_sessions_of_their_own_unless_asked(own_sessions):
     """tools/bench_loop.py's load: each burner leads a session of its own (so where the kernel schedules sessions
     as groups, autogroup, each is a group of its own), or shares this one with --one-session. Stopped by pid."""
-    burners = _bench_loop().start_burners(2, 30.0, own_session)
+    burners = _bench_loop().start_burners(2, 30.0, own_sessions)
     try:
         sessions = [os.getsid(p.pid) for p in burners]
-        if own_session:
+        if own_sessions:
             assert sessions == [p.pid for p in burners]
         else:
             assert sessions == [os.getsid(0)] * 2

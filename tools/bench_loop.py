@@ -9,12 +9,12 @@ simulator's process). After each flight the allocator's ``mpca/<id>/timing`` que
 loop after the command arrived.
 
 ``--load K`` starts K CPU-burning processes of its own for the measurement (they stop by themselves after the
-bench's time, and the bench stops them by pid). The allocator and each burner run in a session of their own, as
-services or programs started from other terminals do: where the kernel groups each session's processes for
-scheduling (autogroup, on by default in most distributions), the allocator then competes as a group of its own with
-the burners and this simulator instead of thread by thread among them (``--one-session``: everything in the
-bench's session, as before). ``--rt-priority N`` runs the allocator and this simulator under
-SCHED_FIFO N (``--cpu``, ``--lock-memory``, ``--cpu-latency-us`` likewise; ``--allocator-cpu`` gives the allocator
+bench's time, and the bench stops them by pid). Each burner runs in a session of its own, as other programs on a
+machine do (a service, another terminal's command), while the allocator runs in the bench's session beside this
+simulator: where the kernel schedules each session's processes as a group (autogroup, on by default in most
+distributions), the loop under test then competes with the load as one group, instead of thread by thread among
+the burners (``--one-session``: the burners in the bench's session too, as before). ``--rt-priority N`` runs the
+allocator and this simulator under SCHED_FIFO N (``--cpu``, ``--lock-memory``, ``--cpu-latency-us`` likewise; ``--allocator-cpu`` gives the allocator
 CPUs of its own). ``--matrix`` runs the three configurations of the README in turn (idle; 2 burners; 4 burners with
 priority 50). In the same process, the in-process wire link (codec + deadline monitor, no transport) and the
 allocator alone (``Allocator``, MPCA) give the step without Zenoh: both step on each demand of one lockstep flight,
@@ -52,7 +52,7 @@ from mpca.sim_client.wire_link import WireLink  # noqa: E402
 from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
 
 MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the README's three configurations
-# the options the processes ran with (and where: sessions), as the report records them
+# the options the processes ran with (and where the burners ran: sessions), as the report records them
 OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "allocator_cpu", "lock_memory", "cpu_latency_us",
            "one_session")
 BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
@@ -116,10 +116,10 @@ class PairedLinks:
         self.alone.set_failure(failure)
 
 
-def start_burners(count: int, seconds: float, own_session: bool = True) -> list[subprocess.Popen]:
+def start_burners(count: int, seconds: float, own_sessions: bool = True) -> list[subprocess.Popen]:
     """``count`` CPU-burning processes that stop by themselves after ``seconds``; each in a session of its own
     (``setsid``: a group of its own where the kernel schedules sessions as groups), or in this one."""
-    return [subprocess.Popen([sys.executable, "-c", BURN, str(seconds)], start_new_session=own_session)
+    return [subprocess.Popen([sys.executable, "-c", BURN, str(seconds)], start_new_session=own_sessions)
             for _ in range(count)]
 
 
@@ -169,10 +169,8 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
     actuators = f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bench_s = args.lockstep_duration + args.realtime_duration + 60.0
-    own_session = not args.one_session
-    burners = start_burners(load, bench_s, own_session)
-    daemon = subprocess.Popen(allocator_command(endpoint, actuators, rt_priority, args), cwd=ROOT,
-                              start_new_session=own_session)
+    burners = start_burners(load, bench_s, own_sessions=not args.one_session)
+    daemon = subprocess.Popen(allocator_command(endpoint, actuators, rt_priority, args), cwd=ROOT)
     report = {"load": load, "rt_priority": rt_priority}
     try:
         # as mpca-sim does in every configuration (the switch interval; the options asked for)
@@ -245,8 +243,8 @@ def main(argv=None) -> int:
                         help="both hold the CPUs within US us of waking (/dev/cpu_dma_latency; 0: idle CPUs poll; "
                              "default: off)")
     parser.add_argument("--one-session", action="store_true",
-                        help="run the allocator and the burners in this bench's session (default: each in a "
-                             "session of its own)")
+                        help="run the burners in this bench's session, beside the allocator and the simulator "
+                             "(default: each burner in a session of its own)")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
     parser.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
                         help="Zenoh configuration file (JSON5) of both sessions (default: none)")
