@@ -12,14 +12,14 @@ loop after the command arrived.
 bench's time, and the bench stops them by pid). Each burner runs in a session of its own, as other programs on a
 machine do (a service, another terminal's command), while the allocator runs in the bench's session beside this
 simulator: where the kernel schedules each session's processes as a group (autogroup, on by default in most
-distributions), the loop under test then competes with the load as one group, instead of thread by thread among
-the burners (``--one-session``: the burners in the bench's session too, as before). ``--rt-priority N`` runs the
+distributions), the loop under test then competes with the load as one group, instead of thread by thread among the
+burners (``--one-session``: the burners in the bench's session too, as before). ``--rt-priority N`` runs the
 allocator and this simulator under SCHED_FIFO N (``--cpu``, ``--lock-memory``, ``--cpu-latency-us`` likewise;
-``--allocator-cpu`` gives the allocator CPUs of its own). ``--matrix`` runs the three configurations of the README in turn (idle; 2 burners; 4 burners with
-priority 50). In the same process, the in-process wire link (codec + deadline monitor, no transport) and the
-allocator alone (``Allocator``, MPCA) give the step without Zenoh: both step on each demand of one lockstep flight,
-back to back in alternating order, and the wire's overhead is the p50 of the per-step differences (the machine's
-speed drifts between two separate runs).
+``--allocator-cpu`` gives the allocator CPUs of its own). ``--matrix`` runs the three configurations of the README
+in turn (idle; 2 burners; 4 burners with priority 50). In the same process, the in-process wire link (codec +
+deadline monitor, no transport) and the allocator alone (``Allocator``, MPCA) give the step without Zenoh: both
+step on each demand of one lockstep flight, back to back in alternating order, and the wire's overhead is the p50
+of the per-step differences (the machine's speed drifts between two separate runs).
 
 Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configurations": [{"load", "rt_priority",
 "lockstep": {...}, "realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...},
