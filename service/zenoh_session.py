@@ -29,6 +29,7 @@ fragmentation).
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
 from pathlib import Path
@@ -44,6 +45,11 @@ PROJECT_DEFAULTS = {
     "transport/link/tx/lease": 3000,   # ms without traffic before a silent peer is given up (keep-alives at 1/4)
 }
 LOW_LATENCY = {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}   # set together
+# Zenoh's runtimes (tokio; RON, read once, when the first session starts): a link's reading task runs on the
+# runtime whose thread the socket wakes, instead of that thread waking one of the RX runtime's (one thread fewer
+# woken per sample received). An explicit ZENOH_RUNTIME in the environment wins.
+RUNTIMES = "(rx: (handover: net), acc: (handover: net))"
+os.environ.setdefault("ZENOH_RUNTIME", RUNTIMES)
 
 
 def _base_config(config_file: str | Path | None) -> zenoh.Config:

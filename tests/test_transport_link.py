@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import gc
 import json
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -206,3 +209,38 @@ def test_the_collector_is_off_while_a_command_is_awaited_and_back_on_after():
         assert seen == [False, False] and not gc.isenabled()
     finally:
         gc.enable()
+
+
+# In a child: two sessions as the project opens them, a sample from one to the other over their link, and the
+# names of the threads Zenoh started.
+RUNTIME_CHILD = """
+import json, os, sys, threading
+from mpca.service.zenoh_session import open_session
+listener = open_session("peer", listen=[sys.argv[1]])
+got = threading.Event()
+subscriber = listener.declare_subscriber("runtime/probe", lambda sample: got.set())
+talker = open_session("peer", connect=[sys.argv[1]])
+for _ in range(100):
+    talker.put("runtime/probe", b"x")
+    if got.wait(0.05):
+        break
+names = sorted({open(f"/proc/self/task/{t}/comm").read().strip().rstrip("0123456789").rstrip("-")
+                for t in os.listdir("/proc/self/task")})
+talker.close(); listener.close()
+print(json.dumps({"received": got.is_set(), "threads": names}))
+"""
+
+
+@pytest.mark.parametrize("environment", [None, "()"])
+def test_a_link_is_read_on_the_net_runtime_unless_the_environment_says_otherwise(environment):
+    """service/zenoh_session.py hands Zenoh's RX runtime over to its net runtime (no thread of its own, so no
+    extra wake-up per sample); an explicit ZENOH_RUNTIME (here Zenoh's own defaults) wins."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if environment is not None:
+        env["ZENOH_RUNTIME"] = environment
+    out = subprocess.run([sys.executable, "-c", RUNTIME_CHILD, f"tcp/127.0.0.1:{free_port()}"], env=env,
+                         capture_output=True, text=True, timeout=60, check=True)
+    got = json.loads(out.stdout)
+    assert got["received"]
+    assert "net" in got["threads"]
+    assert ("rx" in got["threads"]) == (environment is not None), got["threads"]
