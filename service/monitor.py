@@ -252,8 +252,8 @@ class StepMonitor:
     def advance_spare(self) -> None:
         """One piece of the next run's chain, each a few milliseconds (the daemon's watchdog runs them between runs,
         each under the step lock, so that a demand that comes meanwhile waits for one piece at most): make it; warm
-        it up on the trim demand with the failures in force; restart it, prepared for them. A spare prepared for failures that have changed since
-        is prepared again (one piece: the changes reported, a restart)."""
+        it up on the trim demand with the failures in force; restart it, prepared for them. A spare prepared for
+        failures that have changed since is prepared again (one piece: the changes reported, a restart)."""
         if not self.spare_due:
             return
         if self._spare is not None:

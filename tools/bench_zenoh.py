@@ -32,12 +32,14 @@ ROOT = Path(__file__).resolve().parent.parent
 DEMAND_BYTES, ANSWER_BYTES = 400, 80
 WARMUP = 50   # round trips discarded at the start of each measurement
 
-# name -> what differs from the product's sessions: config keys (both sides), environment (both processes),
-# publisher QoS ("plain": Zenoh's defaults instead of STEP_STREAM), how ping receives.
+# name -> what differs from the product's sessions: config keys (both sides), environment (both processes; a
+# ZENOH_RUNTIME replaces the product's, zenoh_session.RUNTIMES, whole), publisher QoS ("plain": Zenoh's defaults
+# instead of STEP_STREAM), how ping receives.
 VARIANTS = {
     "base": {},
     "handler": {"receive": "handler"},
     "lowlatency": {"config": {"transport/unicast/lowlatency": True, "transport/unicast/qos/enabled": False}},
+    "zenohrt": {"env": {"ZENOH_RUNTIME": "()"}},   # Zenoh's own runtimes: a link read on an RX thread the net one wakes
     "rx1": {"env": {"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}},
     "onert": {"env": {"ZENOH_RUNTIME": "(app: (worker_threads: 2), rx: (handover: app), tx: (handover: app), "
                                        "acc: (handover: app), net: (handover: app))"}},
