@@ -72,6 +72,7 @@ class AllocatorDaemon:
     def serve_demand(self, data: bytes, arrival_s: float, reply) -> None:
         """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
         is rejected), timing each stage."""
+        on_cpu = time.thread_time()
         self._waiting = True
         with self._lock:
             self._waiting = False
@@ -83,7 +84,9 @@ class AllocatorDaemon:
                 packet = server.commands_packet(outcome)
                 encoded = time.perf_counter()
                 reply(outcome, packet)
-                server.stages.add(arrival_s, server.decoded_s, answered, encoded, time.perf_counter())
+                published = time.perf_counter()
+                server.stages.add(arrival_s, server.decoded_s, answered, encoded, published, outcome.run_id,
+                                  outcome.sequence, time.thread_time() - on_cpu)
                 if self.rehearsal is not None and not server.last_packet.lockstep:
                     self.rehearsal.noted(data, outcome.run_id, outcome.sequence, arrival_s)
             self._after_step(outcome)
@@ -96,12 +99,10 @@ class AllocatorDaemon:
     def failure(self, data: bytes, confirm) -> None:
         """A failure packet, applied under the step lock, then ``confirm(status packet)`` at once: its failure mask
         confirms the reconfiguration (a lockstep simulator waits for it, so failures and demands stay in order
-        across the two topics). Between runs the next run's chain is prepared for the report first: a client's
-        first demand comes right behind the confirmation."""
+        across the two topics). Between runs the next run's chain is prepared for the report first
+        (:meth:`PacketServer.failure`): a client's first demand comes right behind the confirmation."""
         with self._lock:
             self.server.failure(data)
-            if self.monitor.active_run(time.perf_counter()) is None:
-                self.monitor.make_spare()
             confirm(self.server.status_packet())
 
     def _after_step(self, outcome) -> None:

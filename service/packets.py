@@ -8,6 +8,7 @@ a transport and one through the wire link give the same commands.
 """
 from __future__ import annotations
 
+import heapq
 import logging
 import math
 import time
@@ -42,14 +43,31 @@ class RateLimitedLog:
 
 class StageTimes:
     """How long each stage of the recent steps took (``wire.STAGES``: decode, allocate, encode, publish), over the
-    last 500 steps (10 s at 50 Hz)."""
+    last 500 steps (10 s at 50 Hz), and the slowest steps of the current run, each with its stages and the time its
+    thread was on a CPU (the rest it waited: for the step lock, for a CPU, or, on a virtual machine, for the host)."""
 
-    def __init__(self, keep: int = 500):
+    def __init__(self, keep: int = 500, slowest_kept: int = 5):
         self.samples = RecentSamples(len(wire.STAGES), keep)
+        self.slowest_kept, self.run_id = slowest_kept, None
+        self._slowest: list[tuple] = []   # a min-heap of (total s, sequence, stages s, on CPU s)
 
-    def add(self, arrival_s: float, decoded_s: float, answered_s: float, encoded_s: float, published_s: float):
-        self.samples.add(decoded_s - arrival_s, answered_s - decoded_s, encoded_s - answered_s,
-                         published_s - encoded_s)
+    def add(self, arrival_s: float, decoded_s: float, answered_s: float, encoded_s: float, published_s: float,
+            run_id: int | None = None, sequence: int = 0, on_cpu_s: float = math.nan):
+        stages = (decoded_s - arrival_s, answered_s - decoded_s, encoded_s - answered_s, published_s - encoded_s)
+        self.samples.add(*stages)
+        if run_id != self.run_id:
+            self.run_id, self._slowest = run_id, []
+        entry = (published_s - arrival_s, sequence, stages, on_cpu_s)
+        if len(self._slowest) < self.slowest_kept:
+            heapq.heappush(self._slowest, entry)
+        elif entry[0] > self._slowest[0][0]:
+            heapq.heapreplace(self._slowest, entry)
+
+    def slowest(self) -> list[dict]:
+        """The current run's slowest steps, slowest first: sequence, total and each stage (µs), and on CPU (µs)."""
+        return [{"sequence": sequence, "total_us": round(total * 1e6, 1), "on_cpu_us": round(on_cpu * 1e6, 1)}
+                | {name: round(value * 1e6, 1) for name, value in zip(wire.STAGES, stages)}
+                for total, sequence, stages, on_cpu in sorted(self._slowest, reverse=True)]
 
     def percentiles_us(self, qs) -> list[tuple[int, ...]]:
         """Per percentile in ``qs``, the stages' values in µs (zeros before the first step)."""
@@ -58,13 +76,14 @@ class StageTimes:
         return [tuple(int(v * 1e6) for v in row) for row in self.samples.percentiles(list(qs))]
 
     def summary(self) -> dict:
-        """Per stage: p50, p99, p99.9 and max over the window, in µs (the daemon's timing query)."""
+        """Per stage: p50, p99, p99.9 and max over the window, in µs, and the run's slowest steps (the daemon's
+        timing query)."""
         if not len(self.samples):
             return {"steps": 0}
         p50, p99, p999, most = self.samples.percentiles([50, 99, 99.9, 100]) * 1e6
         stages = {name: {"p50_us": float(p50[i]), "p99_us": float(p99[i]), "p999_us": float(p999[i]),
                          "max_us": float(most[i])} for i, name in enumerate(wire.STAGES)}
-        return {"steps": len(self.samples), "stages": stages}
+        return {"steps": len(self.samples), "stages": stages, "slowest": self.slowest()}
 
 
 class PacketServer:
@@ -116,7 +135,8 @@ class PacketServer:
         return outcome
 
     def failure(self, data: bytes) -> None:
-        """Parse and apply a failure packet (counted and logged when rejected)."""
+        """Parse and apply a failure packet (counted and logged when rejected); between runs, the next run's chain
+        is prepared for it at once (:meth:`StepMonitor.make_spare`), so the first demand does not pay for that."""
         try:
             for message in wire.parse_packet(data):
                 run_id, failure = wire.decode_failure(message, self.m)
@@ -130,6 +150,8 @@ class PacketServer:
             cause = RejectCause(int(err.cause))
             self.monitor.reject(cause, is_demand=False)
             self.log.warning(f"failure:{cause.name}", f"failure report rejected ({cause.name}): {err}")
+        if self.monitor.active_run(self.monitor.clock()) is None:
+            self.monitor.make_spare()
 
     @staticmethod
     def commands_packet(outcome) -> bytes:

@@ -56,6 +56,8 @@ class LinkStats:
     """What the link saw: latency from demand sent to command received, and what went wrong."""
 
     latencies_s: list[float] = field(default_factory=list)
+    sent_s: list[float] = field(default_factory=list)       # when each of them was sent (time.perf_counter)
+    sequences: list[int] = field(default_factory=list)      # and its demand's sequence number (the loop's step)
     encode_s: list[float] = field(default_factory=list)     # the demand bundle's encoding, before it is sent
     wake_s: list[float] = field(default_factory=list)       # command received -> the loop running again
     late: int = 0              # realtime: no command within the period (last one held)
@@ -274,6 +276,8 @@ class TransportLink:
         report, received = latest
         self.stats.wake_s.append(time.perf_counter() - received)
         self.stats.latencies_s.append(received - sent)
+        self.stats.sent_s.append(sent)
+        self.stats.sequences.append(self.sequence)
         if report.status_flags & wire.StatusFlags.FAILURE_UNCONFIRMED:
             self.stats.unconfirmed += 1
             self._resend = True

@@ -208,6 +208,25 @@ def test_the_status_carries_where_the_time_of_the_steps_went():
     assert len(status.stage_p50_us) == len(wire.STAGES) and status.stage_p50_us[1] > 0   # allocating takes time
     assert all(p99 >= p50 for p50, p99 in zip(status.stage_p50_us, status.stage_p99_us))
     assert set(daemon.timing()["stages"]) == set(wire.STAGES)
+    slowest = daemon.timing()["slowest"]
+    assert len(slowest) == 5 and {s["sequence"] for s in slowest} <= set(range(10))
+    assert [s["total_us"] for s in slowest] == sorted((s["total_us"] for s in slowest), reverse=True)
+    for s in slowest:   # its stages add up to it; its thread ran for part of it (never more: nothing ran beside it)
+        assert abs(sum(s[name] for name in wire.STAGES) - s["total_us"]) < 1.0
+        assert 0 < s["on_cpu_us"] <= s["total_us"] + 50
+
+
+def test_the_slowest_steps_are_the_current_runs_with_the_time_their_thread_was_on_a_cpu():
+    from mpca.service.packets import StageTimes
+
+    times = StageTimes(slowest_kept=2)
+    for sequence, total_ms in enumerate((1.0, 4.0, 2.0, 3.0)):   # run 7: arrival at 0, 1 ms decoding
+        times.add(0.0, 1e-3, total_ms * 1e-3 - 2e-4, total_ms * 1e-3 - 1e-4, total_ms * 1e-3, 7, sequence,
+                  on_cpu_s=0.5e-3)
+    assert [(s["sequence"], s["total_us"], s["decode"], s["on_cpu_us"]) for s in times.slowest()] == [
+        (1, 4000.0, 1000.0, 500.0), (3, 3000.0, 1000.0, 500.0)]
+    times.add(0.0, 1e-4, 2e-4, 3e-4, 4e-4, 8, 0, on_cpu_s=1e-4)   # a new run: its own slowest
+    assert [s["sequence"] for s in times.slowest()] == [0] and len(times.samples) == 5
 
 
 def test_a_wire_decoded_demand_steps_without_a_second_check_as_with_it():

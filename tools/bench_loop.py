@@ -24,13 +24,16 @@ of the per-step differences (the machine's speed drifts between two separate run
 Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configurations": [{"load", "rt_priority",
 "lockstep": {...}, "realtime": {...}}], "inprocess_wire_step": {...}, "allocator_step": {...},
 "wire_overhead_p50_ms"}``; each flight's entry holds its percentiles, its counts (late and at which steps, lost,
-deadline misses, fallbacks), its slowest steps ([step, ms]), the allocator's stage percentiles, the rehearsals and
-the host's steal share.
+deadline misses, fallbacks), its slowest steps ([sequence, ms]), the allocator's stage percentiles and its own
+slowest steps (each with its stages and the time its thread was on a CPU), the rehearsals, the host's steal share,
+the share of the CPUs' time the machine's other processes took, and with ``--probe-host`` the probe's CPUs and how
+many slow steps were at least half in one of its stalls.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -38,8 +41,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "tools"))
 
 import mpca.schemas  # noqa: E402,F401  (first: one BLAS thread, before numpy loads)
+import host_probe  # noqa: E402
 import numpy as np  # noqa: E402
 from mpca.schemas import keys  # noqa: E402
 from mpca.service import realtime  # noqa: E402
@@ -54,9 +59,10 @@ from mpca.sim_client.zenoh_link import ZenohLink  # noqa: E402
 MATRIX = ((0, None), (2, None), (4, 50))   # (burners, SCHED_FIFO priority): the README's three configurations
 # the options the processes ran with (and where the burners ran: sessions), as the report records them
 OPTIONS = ("sched_slice_us", "rehearse_ms", "cpu", "allocator_cpu", "lock_memory", "cpu_latency_us",
-           "one_session")
+           "one_session", "probe_host")
 BURN = "import sys, time\nend = time.monotonic() + float(sys.argv[1])\nwhile time.monotonic() < end:\n    pass\n"
-SLOWEST_KEPT = 5   # the slowest steps of each flight in the JSON, [step, ms]: where the maximum comes from
+SLOWEST_KEPT = 5   # the slowest steps of each flight in the JSON, [sequence, ms]: where the maximum comes from
+SLOW_STEP_S = (2e-3, 5e-3)   # --probe-host: the steps this slow, and how many of them were half in a host stall
 
 
 def free_port() -> int:
@@ -75,6 +81,27 @@ def steal_share(before: list[int], after: list[int]) -> float:
     """The share of the CPUs' time the host took (steal) between two :func:`cpu_jiffies` samples."""
     spent = [b - a for a, b in zip(before, after)]
     return spent[7] / sum(spent) if sum(spent) > 0 else 0.0
+
+
+def process_jiffies(pids) -> int:
+    """User and system time so far of these processes, every thread of each (/proc/<pid>/stat, 1/100 s); one that
+    has ended counts 0."""
+    total = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as stat:
+                fields = stat.read().rsplit(")", 1)[1].split()   # after the name: field 3 (state) on
+            total += int(fields[11]) + int(fields[12])            # utime, stime: fields 14 and 15
+        except (OSError, IndexError, ValueError):
+            continue
+    return total
+
+
+def other_share(before: list[int], after: list[int], ours: int) -> float:
+    """The share of the CPUs' time that went to processes not in the bench (user, nice and system time less
+    ``ours``, the bench's processes' own jiffies between the two :func:`cpu_jiffies` samples)."""
+    spent = [b - a for a, b in zip(before, after)]
+    return max(0, sum(spent[:3]) - ours) / sum(spent) if sum(spent) > 0 else 0.0
 
 
 def percentiles(seconds) -> dict:
@@ -139,27 +166,56 @@ def allocator_command(endpoint: str, actuators: str, rt_priority, args) -> list[
     return command + (["--lock-memory"] if args.lock_memory else [])
 
 
-def fly(session, scenario, vehicle, clock: str, duration_s: float) -> dict:
-    """One flight over Zenoh: the link's latency, its counts and the allocator's stage times."""
+def host_stalls(probes: list[dict], s) -> dict:
+    """The host probe's CPUs and the flight's slow steps: how many of those a stall of the probe covered at least
+    half of (:func:`host_probe.overlapping`)."""
+    stalls = [stall for probe in probes for stall in probe["stalls"]]
+    steps = list(zip(s.sent_s, s.latencies_s))
+    slowest = [steps[k] for k in np.argsort(s.latencies_s)[::-1][:SLOWEST_KEPT]]
+    counts = {"slowest_half_stalled": host_probe.overlapping(slowest, stalls)}
+    for slow_s in SLOW_STEP_S:
+        slow = [step for step in steps if step[1] >= slow_s]
+        counts[f"steps_over_{slow_s * 1e3:g}ms"] = len(slow)
+        counts[f"of_which_half_stalled_{slow_s * 1e3:g}ms"] = sum(host_probe.overlapping(slow, stalls))
+    return counts | {"cpus": [{k: v for k, v in probe.items() if k != "stalls"} | {"stalls": len(probe["stalls"])}
+                              for probe in probes]}
+
+
+def fly(session, scenario, vehicle, clock: str, duration_s: float, probe_host: bool = False,
+        ours: tuple[int, ...] = ()) -> dict:
+    """One flight over Zenoh: the link's latency, its counts and the allocator's stage times (and with
+    ``probe_host``, the machine's own stalls beside it: :mod:`host_probe`); ``ours``: the pids of the bench's other
+    processes (the allocator, the burners), so that the share of CPU time other processes took can be told."""
     link = ZenohLink(session, vehicle, "bench", clock=clock)
+    probes = []
     try:
         if not link.wait_for_allocator(15.0):
             raise SystemExit("bench_loop: the allocator did not come up")
         if not link.wait_until_free(5.0):   # as mpca-sim does: the last flight's run may still own the id
             raise SystemExit(f"bench_loop: run {link.busy_with()} still owns the vehicle id")
-        before = cpu_jiffies()
+        if probe_host:   # a lockstep flight ends sooner than its duration; the probes outlast the slowest one
+            probes = host_probe.start(duration_s + 5.0, sorted(os.sched_getaffinity(0)))
+        pids = (os.getpid(), *ours, *(probe.pid for probe in probes))
+        before, ours_before = cpu_jiffies(), process_jiffies(pids)
         result = run(scenario, link, vehicle=vehicle, duration_s=duration_s)
-        steal, s = steal_share(before, cpu_jiffies()), link.stats
+        after, s = cpu_jiffies(), link.stats
+        steal, other = steal_share(before, after), other_share(before, after, process_jiffies(pids) - ours_before)
         timing = next((json.loads(r.ok.payload.to_bytes()) for r in session.get(keys.timing("bench"), timeout=5.0)
                        if r.ok is not None), {})
         slowest = np.argsort(s.latencies_s)[::-1][:SLOWEST_KEPT]
         return percentiles(s.latencies_s) | {
-            "slowest_steps": [[int(k), round(s.latencies_s[k] * 1e3, 3)] for k in slowest],
+            "slowest_steps": [[s.sequences[k], round(s.latencies_s[k] * 1e3, 3)] for k in slowest],
+            "allocator_slowest": timing.get("slowest", []),
             "late": s.late, "late_steps": list(s.late_steps), "lost": s.lost, "deadline_misses": s.deadline_misses,
             "fallbacks": s.fallbacks, "wall_s": result.wall_time_s, "allocator_stages_us": timing.get("stages", {}),
-            "rehearsals": timing.get("rehearsals"), "host_steal_share": steal,
-            "simulator_stages_ms": {"encode": percentiles(s.encode_s), "wake": percentiles(s.wake_s)}}
+            "rehearsals": timing.get("rehearsals"), "host_steal_share": steal, "other_processes_share": other,
+            "simulator_stages_ms": {"encode": percentiles(s.encode_s), "wake": percentiles(s.wake_s)}} | (
+            {"host_probe": host_stalls(host_probe.collect(probes, stop=True), s)} if probes else {})
     finally:
+        for probe in probes:
+            if probe.poll() is None:
+                probe.kill()
+                probe.wait()
         link.close()
 
 
@@ -180,7 +236,8 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
         session = open_session("peer", connect=[endpoint], config_file=args.zenoh_config)
         try:
             for clock, duration in (("lockstep", args.lockstep_duration), ("realtime", args.realtime_duration)):
-                report[clock] = fly(session, scenario, vehicle, clock, duration)
+                report[clock] = fly(session, scenario, vehicle, clock, duration, args.probe_host,
+                                    (daemon.pid, *(burner.pid for burner in burners)))
         finally:
             session.close()
     finally:
@@ -209,13 +266,26 @@ def print_report(report: dict) -> None:
             late = f" (steps {', '.join(map(str, r['late_steps']))})" if r["late_steps"] else ""
             print(_row(f"{name:<22} {clock}", r) + f"  late {r['late']}{late}, lost {r['lost']}, "
                   f"deadline misses {r['deadline_misses']}, fallbacks {r['fallbacks']}, "
-                  f"host steal {r['host_steal_share']:.1%}")
+                  f"host steal {r['host_steal_share']:.1%}, other processes {r['other_processes_share']:.1%}")
             stages = r["allocator_stages_us"]
             if stages:
                 print(f"{'':<32} allocator p50/p99 us: " + ", ".join(
                     f"{k} {v['p50_us']:.0f}/{v['p99_us']:.0f}" for k, v in stages.items())
                       + f"; simulator encode {r['simulator_stages_ms']['encode']['p50_ms'] * 1e3:.0f} us, "
                       f"wake {r['simulator_stages_ms']['wake']['p50_ms'] * 1e3:.0f} us")
+            print(f"{'':<32} slowest ms: " + ", ".join(
+                f"{ms:.1f} (step {k}{', half in a host stall' if stalled else ''})" for (k, ms), stalled in zip(
+                    r["slowest_steps"], r.get("host_probe", {}).get("slowest_half_stalled", [False] * SLOWEST_KEPT)))
+                  + "; the allocator's: " + ", ".join(
+                      f"{a['total_us'] / 1e3:.1f} (step {a['sequence']}, on CPU {a['on_cpu_us'] / 1e3:.1f})"
+                      for a in r["allocator_slowest"][:3]))
+            probe = r.get("host_probe")
+            if probe:
+                print(f"{'':<32} host probe: " + ", ".join(
+                    f"CPU {c['cpu']} max {c['max_ms']:.1f} ms, {c['stalls']} stalls" for c in probe["cpus"]) + "; "
+                      + ", ".join(f"steps over {ms:g} ms {probe[f'steps_over_{ms:g}ms']} "
+                                  f"({probe[f'of_which_half_stalled_{ms:g}ms']} at least half in a stall)"
+                                  for ms in (t * 1e3 for t in SLOW_STEP_S)))
     for name in ("inprocess_wire_step", "allocator_step"):
         print(_row(name, report[name]))
     print(f"wire overhead (codec + monitor), p50 of the paired differences: {report['wire_overhead_p50_ms'] * 1e3:.0f} us")
@@ -245,6 +315,9 @@ def main(argv=None) -> int:
     parser.add_argument("--one-session", action="store_true",
                         help="run the burners in this bench's session, beside the allocator and the simulator "
                              "(default: each burner in a session of its own)")
+    parser.add_argument("--probe-host", action="store_true",
+                        help="beside each flight, a 1 ms sleeper on each CPU under SCHED_FIFO 90 (tools/host_probe.py): "
+                             "the machine's own stalls, and how many of the flight's slow steps were at least half in one")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
     parser.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
                         help="Zenoh configuration file (JSON5) of both sessions (default: none)")
