@@ -361,3 +361,19 @@ def test_the_daemon_makes_the_next_runs_chain_between_runs():
         daemon.stop()
         import gc
         gc.unfreeze()
+
+
+def test_a_failure_reported_before_the_first_demand_is_prepared_for_without_a_daemon():
+    """PacketServer (the daemon's per-packet path, also the simulator's in-process wire link) makes the next run's
+    chain for a failure reported between runs, as the daemon does: the first demand of a run flown with a lock from
+    t = 0 finds its chain set up and misses no deadline."""
+    from mpca.schemas.contract import AllocationResult
+    from mpca.sim_client.wire_link import WireLink
+
+    link = WireLink(VEHICLE)
+    monitor = link.server.monitor
+    link.set_failure(LOCK)
+    assert not monitor.spare_due and set(monitor._spare_for) == {LOCK.surface}
+    first = link.step(next(iter(demands(1))))
+    assert isinstance(first, AllocationResult) and first.compute_time_s < SAMPLE_PERIOD_S
+    assert monitor.counters.deadline_misses == 0 and monitor.failure_mask == 1 << LOCK.surface
