@@ -72,10 +72,11 @@ class AllocatorDaemon:
     def serve_demand(self, data: bytes, arrival_s: float, reply) -> None:
         """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
         is rejected), timing each stage."""
-        on_cpu = time.thread_time()
+        on_cpu, entered = time.thread_time(), time.perf_counter()
         self._waiting = True
         with self._lock:
             self._waiting = False
+            locked = time.perf_counter()
             server = self.server
             outcome = server.demand(data, arrival_s)
             if outcome is not None:   # only the run that owns the vehicle id keeps it from going stale
@@ -86,7 +87,7 @@ class AllocatorDaemon:
                 reply(outcome, packet)
                 published = time.perf_counter()
                 server.stages.add(arrival_s, server.decoded_s, answered, encoded, published, outcome.run_id,
-                                  outcome.sequence, time.thread_time() - on_cpu)
+                                  outcome.sequence, time.thread_time() - on_cpu, locked - entered)
                 if self.rehearsal is not None and not server.last_packet.lockstep:
                     self.rehearsal.noted(data, outcome.run_id, outcome.sequence, arrival_s)
             self._after_step(outcome)
@@ -185,9 +186,10 @@ class AllocatorDaemon:
         a client the vehicle id is free. Never while a run is active: a piece takes 4-18 ms here at idle, 10-33 beside
         busy processes, and Python cannot stop it when the next demand comes (run after real-time answers beside 2
         burners, pieces made the 2nd-5th demands of three runs in eight late)."""
-        while self.monitor.spare_due and self.monitor.active_run(time.perf_counter()) is None \
-                and not self._stop.is_set():
-            with self._lock:
+        while self.monitor.spare_due and not self._stop.is_set():
+            with self._lock:   # asked again under the lock: a run's first answer, just given, makes it active
+                if self.monitor.active_run(time.perf_counter()) is not None:
+                    return
                 self.monitor.advance_spare()
 
     def _hold_if_stale(self, now: float) -> None:

@@ -213,7 +213,7 @@ def test_the_status_carries_where_the_time_of_the_steps_went():
     assert [s["total_us"] for s in slowest] == sorted((s["total_us"] for s in slowest), reverse=True)
     for s in slowest:   # its stages add up to it; its thread ran for part of it (never more: nothing ran beside it)
         assert abs(sum(s[name] for name in wire.STAGES) - s["total_us"]) < 1.0
-        assert 0 < s["on_cpu_us"] <= s["total_us"] + 50
+        assert 0 < s["on_cpu_us"] <= s["total_us"] + 50 and 0 <= s["lock_wait_us"] <= s["decode"]
 
 
 def test_the_slowest_steps_are_the_current_runs_with_the_time_their_thread_was_on_a_cpu():
@@ -222,9 +222,9 @@ def test_the_slowest_steps_are_the_current_runs_with_the_time_their_thread_was_o
     times = StageTimes(slowest_kept=2)
     for sequence, total_ms in enumerate((1.0, 4.0, 2.0, 3.0)):   # run 7: arrival at 0, 1 ms decoding
         times.add(0.0, 1e-3, total_ms * 1e-3 - 2e-4, total_ms * 1e-3 - 1e-4, total_ms * 1e-3, 7, sequence,
-                  on_cpu_s=0.5e-3)
-    assert [(s["sequence"], s["total_us"], s["decode"], s["on_cpu_us"]) for s in times.slowest()] == [
-        (1, 4000.0, 1000.0, 500.0), (3, 3000.0, 1000.0, 500.0)]
+                  on_cpu_s=0.5e-3, lock_wait_s=0.7e-3)
+    assert [(s["sequence"], s["total_us"], s["decode"], s["on_cpu_us"], s["lock_wait_us"]) for s in times.slowest()] == [
+        (1, 4000.0, 1000.0, 500.0, 700.0), (3, 3000.0, 1000.0, 500.0, 700.0)]
     times.add(0.0, 1e-4, 2e-4, 3e-4, 4e-4, 8, 0, on_cpu_s=1e-4)   # a new run: its own slowest
     assert [s["sequence"] for s in times.slowest()] == [0] and len(times.samples) == 5
 
@@ -377,3 +377,27 @@ def test_a_failure_reported_before_the_first_demand_is_prepared_for_without_a_da
     first = link.step(next(iter(demands(1))))
     assert isinstance(first, AllocationResult) and first.compute_time_s < SAMPLE_PERIOD_S
     assert monitor.counters.deadline_misses == 0 and monitor.failure_mask == 1 << LOCK.surface
+
+
+def test_a_spare_piece_waiting_for_the_step_lock_is_not_made_once_a_run_has_started():
+    """The watchdog asks whether a run is active again once it holds the step lock: a run whose first demand held
+    the lock meanwhile is active by then, and a piece (milliseconds Python cannot stop) would hold its next demand."""
+    import threading
+    import time
+
+    from mpca.service.daemon import AllocatorDaemon
+
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    daemon = AllocatorDaemon(monitor)
+    monitor.warm_up()
+    assert monitor.spare_due and monitor._spare_pieces is None
+    with daemon._lock:   # a first demand is being served
+        watchdog = threading.Thread(target=daemon._finish_spare_between_runs)
+        watchdog.start()
+        time.sleep(0.2)   # the watchdog saw no run active and waits for the lock
+        assert watchdog.is_alive()
+        monitor.step(next(iter(demands(1))), 4, 0, arrival_s=time.perf_counter(), new_run=True)
+    watchdog.join(5.0)
+    assert not watchdog.is_alive()
+    assert monitor.active_run(time.perf_counter()) == 4
+    assert monitor.spare_due and monitor._spare_pieces is None   # no piece was made

@@ -277,7 +277,8 @@ def print_report(report: dict) -> None:
                 f"{ms:.1f} (step {k}{', half in a host stall' if stalled else ''})" for (k, ms), stalled in zip(
                     r["slowest_steps"], r.get("host_probe", {}).get("slowest_half_stalled", [False] * SLOWEST_KEPT)))
                   + "; the allocator's: " + ", ".join(
-                      f"{a['total_us'] / 1e3:.1f} (step {a['sequence']}, on CPU {a['on_cpu_us'] / 1e3:.1f})"
+                      f"{a['total_us'] / 1e3:.1f} (step {a['sequence']}, on CPU {a['on_cpu_us'] / 1e3:.1f}, "
+                      f"lock {a['lock_wait_us'] / 1e3:.1f})"
                       for a in r["allocator_slowest"][:3]))
             probe = r.get("host_probe")
             if probe:
