@@ -14,6 +14,7 @@ import gc
 import json
 import logging
 import math
+import sys
 import threading
 import time
 
@@ -30,6 +31,24 @@ log = logging.getLogger("mpca.allocator")
 STATUS_PERIOD_S = 0.2      # allocator status at 5 Hz
 GC_EVERY_STEPS = 50        # a young-generation collection after the answer, every this many steps
 GC_OLDER_EVERY = 10        # every this many of those, the next generation too (a full one after 100 young ones)
+
+
+class StepLock:
+    """The step lock (``with`` it), noting who holds it: the thread's name and the function that took it, so that a
+    demand that had to wait for it can say what held it up (the slowest steps of the timing query)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.holder: str | None = None
+
+    def __enter__(self):
+        self._lock.acquire()
+        self.holder = f"{threading.current_thread().name}: {sys._getframe(1).f_code.co_name}"
+        return self
+
+    def __exit__(self, *exc):
+        self.holder = None
+        self._lock.release()
 
 
 class AllocatorDaemon:
@@ -57,7 +76,7 @@ class AllocatorDaemon:
         self.monitor, self.period_s, self.telemetry = monitor, period_s, telemetry
         self.server = PacketServer(monitor)
         self.transports: list = []
-        self._lock = threading.Lock()
+        self._lock = StepLock()
         self._waiting = False   # a demand waits for the step lock: a rehearsal holding it gives way
         self.load = MachineLoad()   # busy CPUs: no rehearsal
         self.rehearsal = None if rehearsal_lead_s is None else Rehearsal(
@@ -72,7 +91,7 @@ class AllocatorDaemon:
     def serve_demand(self, data: bytes, arrival_s: float, reply) -> None:
         """Parse, check, allocate, encode and ``reply(outcome, packet)`` on this thread (nothing when the demand
         is rejected), timing each stage."""
-        on_cpu, entered = time.thread_time(), time.perf_counter()
+        on_cpu, entered, held_by = time.thread_time(), time.perf_counter(), self._lock.holder
         self._waiting = True
         with self._lock:
             self._waiting = False
@@ -87,7 +106,7 @@ class AllocatorDaemon:
                 reply(outcome, packet)
                 published = time.perf_counter()
                 server.stages.add(arrival_s, server.decoded_s, answered, encoded, published, outcome.run_id,
-                                  outcome.sequence, time.thread_time() - on_cpu, locked - entered)
+                                  outcome.sequence, time.thread_time() - on_cpu, locked - entered, held_by)
                 if self.rehearsal is not None and not server.last_packet.lockstep:
                     self.rehearsal.noted(data, outcome.run_id, outcome.sequence, arrival_s)
             self._after_step(outcome)

@@ -50,27 +50,28 @@ class StageTimes:
     def __init__(self, keep: int = 500, slowest_kept: int = 5):
         self.samples = RecentSamples(len(wire.STAGES), keep)
         self.slowest_kept, self.run_id = slowest_kept, None
-        self._slowest: list[tuple] = []   # a min-heap of (total s, sequence, stages s, on CPU s, lock wait s)
+        self._slowest: list[tuple] = []   # a min-heap of (total s, sequence, stages s, on CPU s, lock wait s, holder)
 
     def add(self, arrival_s: float, decoded_s: float, answered_s: float, encoded_s: float, published_s: float,
-            run_id: int | None = None, sequence: int = 0, on_cpu_s: float = math.nan, lock_wait_s: float = math.nan):
+            run_id: int | None = None, sequence: int = 0, on_cpu_s: float = math.nan, lock_wait_s: float = math.nan,
+            held_by: str | None = None):
         stages = (decoded_s - arrival_s, answered_s - decoded_s, encoded_s - answered_s, published_s - encoded_s)
         self.samples.add(*stages)
         if run_id != self.run_id:
             self.run_id, self._slowest = run_id, []
-        entry = (published_s - arrival_s, sequence, stages, on_cpu_s, lock_wait_s)
+        entry = (published_s - arrival_s, sequence, stages, on_cpu_s, lock_wait_s, held_by)
         if len(self._slowest) < self.slowest_kept:
             heapq.heappush(self._slowest, entry)
         elif entry[0] > self._slowest[0][0]:
             heapq.heapreplace(self._slowest, entry)
 
     def slowest(self) -> list[dict]:
-        """The current run's slowest steps, slowest first: sequence, total and each stage (µs), the time on a CPU and
-        the wait for the step lock (µs, part of decode: another thread held it)."""
+        """The current run's slowest steps, slowest first: sequence, total and each stage (µs), the time on a CPU, the
+        wait for the step lock (µs, part of decode) and who held the lock when the demand came (None: no one)."""
         return [{"sequence": sequence, "total_us": round(total * 1e6, 1), "on_cpu_us": round(on_cpu * 1e6, 1),
-                 "lock_wait_us": round(lock_wait * 1e6, 1)}
+                 "lock_wait_us": round(lock_wait * 1e6, 1), "lock_held_by": held_by}
                 | {name: round(value * 1e6, 1) for name, value in zip(wire.STAGES, stages)}
-                for total, sequence, stages, on_cpu, lock_wait in sorted(self._slowest, reverse=True)]
+                for total, sequence, stages, on_cpu, lock_wait, held_by in sorted(self._slowest, reverse=True)]
 
     def percentiles_us(self, qs) -> list[tuple[int, ...]]:
         """Per percentile in ``qs``, the stages' values in µs (zeros before the first step)."""

@@ -401,3 +401,29 @@ def test_a_spare_piece_waiting_for_the_step_lock_is_not_made_once_a_run_has_star
     assert not watchdog.is_alive()
     assert monitor.active_run(time.perf_counter()) == 4
     assert monitor.spare_due and monitor._spare_pieces is None   # no piece was made
+
+
+def test_a_demand_that_waited_for_the_step_lock_says_how_long_and_who_held_it():
+    import threading
+    import time
+
+    from mpca.schemas import wire
+    from mpca.service.daemon import AllocatorDaemon
+
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    daemon = AllocatorDaemon(monitor)
+    monitor.warm_up()
+    packet = wire.encode_demand(next(iter(demands(1))), run_id=6, time_usec=0, lockstep=True, new_run=True)
+
+    def holding_the_lock():
+        with daemon._lock:
+            step = threading.Thread(target=daemon.serve_demand, args=(packet, time.perf_counter(), lambda *_: None))
+            step.start()
+            time.sleep(0.05)
+        step.join(5.0)
+
+    holding_the_lock()
+    [slowest] = daemon.timing()["slowest"]
+    assert slowest["lock_held_by"] == f"{threading.current_thread().name}: holding_the_lock"
+    assert 40_000 <= slowest["lock_wait_us"] <= slowest["decode"] <= slowest["total_us"]
+    assert daemon._lock.holder is None   # released

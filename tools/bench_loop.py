@@ -278,7 +278,8 @@ def print_report(report: dict) -> None:
                     r["slowest_steps"], r.get("host_probe", {}).get("slowest_half_stalled", [False] * SLOWEST_KEPT)))
                   + "; the allocator's: " + ", ".join(
                       f"{a['total_us'] / 1e3:.1f} (step {a['sequence']}, on CPU {a['on_cpu_us'] / 1e3:.1f}, "
-                      f"lock {a['lock_wait_us'] / 1e3:.1f})"
+                      f"lock {a['lock_wait_us'] / 1e3:.1f}"
+                      + (f" held by {a['lock_held_by']})" if a["lock_wait_us"] >= 1e3 else ")")
                       for a in r["allocator_slowest"][:3]))
             probe = r.get("host_probe")
             if probe:
