@@ -51,6 +51,35 @@ class StepLock:
         self._lock.release()
 
 
+class InTurn:
+    """Packets sent in the order they were made, each made under the step lock with a turn (:meth:`turn`) and sent
+    after it (:meth:`send`), so that no one holds the step lock while a publication is on its way out."""
+
+    def __init__(self):
+        self._changed = threading.Condition()
+        self._given = self._sent = 0
+
+    def turn(self) -> int:
+        """The next turn (under the step lock: turns follow the order in which the packets were made)."""
+        self._given += 1
+        return self._given - 1
+
+    def send(self, turn: int, packet: bytes, publishers) -> None:
+        """``packet`` to each of ``publishers`` once the packets of every earlier turn are out."""
+        with self._changed:
+            self._changed.wait_for(lambda: self._sent == turn)
+            try:
+                for publish in publishers:
+                    publish(packet)
+            finally:
+                self._sent += 1
+                self._changed.notify_all()
+
+    def wait_all_sent(self, timeout_s: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(lambda: self._sent == self._given, timeout_s)
+
+
 class AllocatorDaemon:
     """One vehicle's allocator service behind any number of transports.
 
@@ -77,6 +106,7 @@ class AllocatorDaemon:
         self.server = PacketServer(monitor)
         self.transports: list = []
         self._lock = StepLock()
+        self._statuses = InTurn()   # statuses made under the step lock go out in that order, after it
         self._waiting = False   # a demand waits for the step lock: a rehearsal holding it gives way
         self.load = MachineLoad()   # busy CPUs: no rehearsal
         self.rehearsal = None if rehearsal_lead_s is None else Rehearsal(
@@ -123,7 +153,8 @@ class AllocatorDaemon:
         (:meth:`PacketServer.failure`): a client's first demand comes right behind the confirmation."""
         with self._lock:
             self.server.failure(data)
-            confirm(self.server.status_packet())
+            packet, turn = self.server.status_packet(), self._statuses.turn()
+        self._statuses.send(turn, packet, (confirm,))
 
     def _after_step(self, outcome) -> None:
         """What may wait until the answer is out: the allocators' preparation for the next step (a refresh of
@@ -174,6 +205,7 @@ class AllocatorDaemon:
         for thread in self._threads:
             thread.join(timeout=2.0)
         with self._lock:
+            self._statuses.wait_all_sent(2.0)   # no status on its way out
             for transport in self.transports:
                 transport.stop()
         gc.enable()
@@ -193,11 +225,14 @@ class AllocatorDaemon:
             self._finish_spare_between_runs()   # before a status can tell a client the vehicle id is free
             if time.perf_counter() >= next_status:   # the percentiles outside the step lock: no demand waits for them
                 next_status += STATUS_PERIOD_S
-                timing = self.server.status_timing()
-                with self._lock:   # the packet under it, so statuses go out in the order of what they report
-                    packet = self.server.status_packet(timing)
-                    for transport in self.transports:
-                        transport.publish_status(packet)
+                self.publish_status(self.server.status_timing())
+
+    def publish_status(self, timing: tuple) -> None:
+        """The status, made under the step lock (what it reports is one moment's) and published after it (a
+        publication under it, preempted on a busy machine, once held a demand up for 46 ms)."""
+        with self._lock:
+            packet, turn = self.server.status_packet(timing), self._statuses.turn()
+        self._statuses.send(turn, packet, [transport.publish_status for transport in self.transports])
 
     def _finish_spare_between_runs(self) -> None:
         """While no run is active, the next run's chain, a piece at a time under the step lock: made (a run has

@@ -427,3 +427,41 @@ def test_a_demand_that_waited_for_the_step_lock_says_how_long_and_who_held_it():
     assert slowest["lock_held_by"] == f"{threading.current_thread().name}: holding_the_lock"
     assert 40_000 <= slowest["lock_wait_us"] <= slowest["decode"] <= slowest["total_us"]
     assert daemon._lock.holder is None   # released
+
+
+def test_a_status_on_its_way_out_holds_no_demand_up_and_statuses_leave_in_order():
+    """The status is made under the step lock and published after it: a publication that takes long (a preempted
+    thread, a slow link) no longer holds the step lock, and a second status waits for the first to be out."""
+    import threading
+    import time
+
+    from mpca.schemas import wire
+    from mpca.service.daemon import AllocatorDaemon
+
+    monitor = StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE))
+    daemon = AllocatorDaemon(monitor)
+    monitor.warm_up()
+    sent, publishing, release = [], threading.Event(), threading.Event()
+
+    class SlowTransport:
+        def publish_status(self, packet):
+            publishing.set()
+            release.wait(5.0)
+            sent.append(wire.decode_status(wire.parse_packet(packet)[0]).steps)
+
+    daemon.transports = [SlowTransport()]
+    first = threading.Thread(target=daemon.publish_status, args=(daemon.server.status_timing(),))
+    first.start()
+    assert publishing.wait(2.0)
+    answers = []
+    packet = wire.encode_demand(next(iter(demands(1))), run_id=7, time_usec=0, lockstep=True, new_run=True)
+    daemon.serve_demand(packet, time.perf_counter(), lambda outcome, data: answers.append(data))
+    assert len(answers) == 1 and daemon._lock.holder is None   # served while the status was on its way out
+    second = threading.Thread(target=daemon.publish_status, args=(daemon.server.status_timing(),))
+    second.start()
+    time.sleep(0.1)
+    assert sent == [] and daemon._lock.holder is None   # the second waits for the first, not holding the lock
+    release.set()
+    first.join(5.0)
+    second.join(5.0)
+    assert sent == [0, 1]   # in the order they were made: before the step, after it
