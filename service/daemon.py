@@ -220,8 +220,9 @@ class AllocatorDaemon:
         next_status = time.perf_counter() + STATUS_PERIOD_S
         while not self._stop.wait(self.period_s):
             self.load.sample()
-            with self._lock:
-                self._hold_if_stale(time.perf_counter())
+            if self._demands_stopped(time.perf_counter()):   # while demands come, the lock is not taken
+                with self._lock:
+                    self._hold_if_stale(time.perf_counter())
             self._finish_spare_between_runs()   # before a status can tell a client the vehicle id is free
             if time.perf_counter() >= next_status:   # the percentiles outside the step lock: no demand waits for them
                 next_status += STATUS_PERIOD_S
@@ -246,11 +247,15 @@ class AllocatorDaemon:
                     return
                 self.monitor.advance_spare()
 
+    def _demands_stopped(self, now: float) -> bool:
+        """Whether no demand has come for ``STALE_PERIODS`` periods (read without the step lock: the watchdog takes
+        it only then, so that beside busy processes it is not preempted holding it while demands come)."""
+        return self.last_demand_s is not None and now - self.last_demand_s > STALE_PERIODS * self.period_s
+
     def _hold_if_stale(self, now: float) -> None:
         """Publish the STALE hold when it is due (the run has gone stale: the monitor's ``active_run``, which does
         not count the time spent refusing other runs' demands)."""
-        if self.last_demand_s is None or now - self.last_demand_s <= STALE_PERIODS * self.period_s or \
-                self.monitor.active_run(now) is not None:
+        if not self._demands_stopped(now) or self.monitor.active_run(now) is not None:
             return
         if self._stale_published_s is not None and now - self._stale_published_s < 0.999 * self.period_s:
             return

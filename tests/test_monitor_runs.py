@@ -465,3 +465,13 @@ def test_a_status_on_its_way_out_holds_no_demand_up_and_statuses_leave_in_order(
     first.join(5.0)
     second.join(5.0)
     assert sent == [0, 1]   # in the order they were made: before the step, after it
+
+
+def test_the_watchdog_takes_the_step_lock_for_staleness_only_once_demands_have_stopped():
+    from mpca.service.daemon import AllocatorDaemon
+
+    daemon = AllocatorDaemon(StepMonitor(VEHICLE, lambda: FallbackChain.default(VEHICLE)))
+    assert not daemon._demands_stopped(100.0)             # no demand yet: nothing to hold
+    daemon.last_demand_s = 100.0
+    assert not daemon._demands_stopped(100.0 + STALE_PERIODS * SAMPLE_PERIOD_S)   # still within the periods
+    assert daemon._demands_stopped(100.0 + (STALE_PERIODS + 1) * SAMPLE_PERIOD_S)
