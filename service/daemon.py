@@ -147,10 +147,11 @@ class AllocatorDaemon:
             return call()
 
     def failure(self, data: bytes, confirm) -> None:
-        """A failure packet, applied under the step lock, then ``confirm(status packet)`` at once: its failure mask
-        confirms the reconfiguration (a lockstep simulator waits for it, so failures and demands stay in order
-        across the two topics). Between runs the next run's chain is prepared for the report first
-        (:meth:`PacketServer.failure`): a client's first demand comes right behind the confirmation."""
+        """A failure packet, applied under the step lock, then ``confirm(status packet)`` at once, the status made
+        under the lock and sent after it (in turn with the others): its failure mask confirms the reconfiguration (a
+        lockstep simulator waits for it, so failures and demands stay in order across the two topics). Between runs
+        the next run's chain is prepared for the report first (:meth:`PacketServer.failure`): a client's first demand
+        comes right behind the confirmation."""
         with self._lock:
             self.server.failure(data)
             packet, turn = self.server.status_packet(), self._statuses.turn()

@@ -44,8 +44,8 @@ class RateLimitedLog:
 class StageTimes:
     """How long each stage of the recent steps took (``wire.STAGES``: decode, allocate, encode, publish), over the
     last 500 steps (10 s at 50 Hz), and the slowest steps of the current run, each with its stages, the time its
-    thread was on a CPU (the rest it waited: for the step lock, for a CPU, or, on a virtual machine, for the host) and
-    its wait for the step lock."""
+    thread was on a CPU (the rest it waited: for the step lock, for a CPU, or, on a virtual machine, for the host), its
+    wait for the step lock and who held that lock."""
 
     def __init__(self, keep: int = 500, slowest_kept: int = 5):
         self.samples = RecentSamples(len(wire.STAGES), keep)

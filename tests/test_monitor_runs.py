@@ -223,8 +223,8 @@ def test_the_slowest_steps_are_the_current_runs_with_the_time_their_thread_was_o
     for sequence, total_ms in enumerate((1.0, 4.0, 2.0, 3.0)):   # run 7: arrival at 0, 1 ms decoding
         times.add(0.0, 1e-3, total_ms * 1e-3 - 2e-4, total_ms * 1e-3 - 1e-4, total_ms * 1e-3, 7, sequence,
                   on_cpu_s=0.5e-3, lock_wait_s=0.7e-3)
-    assert [(s["sequence"], s["total_us"], s["decode"], s["on_cpu_us"], s["lock_wait_us"]) for s in times.slowest()] == [
-        (1, 4000.0, 1000.0, 500.0, 700.0), (3, 3000.0, 1000.0, 500.0, 700.0)]
+    kept = [(s["sequence"], s["total_us"], s["decode"], s["on_cpu_us"], s["lock_wait_us"]) for s in times.slowest()]
+    assert kept == [(1, 4000.0, 1000.0, 500.0, 700.0), (3, 3000.0, 1000.0, 500.0, 700.0)]
     times.add(0.0, 1e-4, 2e-4, 3e-4, 4e-4, 8, 0, on_cpu_s=1e-4)   # a new run: its own slowest
     assert [s["sequence"] for s in times.slowest()] == [0] and len(times.samples) == 5
 

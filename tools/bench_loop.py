@@ -318,8 +318,9 @@ def main(argv=None) -> int:
                         help="run the burners in this bench's session, beside the allocator and the simulator "
                              "(default: each burner in a session of its own)")
     parser.add_argument("--probe-host", action="store_true",
-                        help="beside each flight, a 1 ms sleeper on each CPU under SCHED_FIFO 90 (tools/host_probe.py): "
-                             "the machine's own stalls, and how many of the flight's slow steps were at least half in one")
+                        help="beside each flight, a 1 ms sleeper on each CPU under SCHED_FIFO 90 "
+                             "(tools/host_probe.py): the machine's own stalls, and how many of the flight's slow steps "
+                             "were at least half in one")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
     parser.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
                         help="Zenoh configuration file (JSON5) of both sessions (default: none)")

@@ -82,7 +82,8 @@ def overlapping(steps: list[tuple[float, float]], stalls: list[list[float]]) -> 
             for sent, latency in steps]
 
 
-def start(duration_s: float, cpus: list[int], priority: int = PRIORITY, timeout_s: float = 30.0) -> list[subprocess.Popen]:
+def start(duration_s: float, cpus: list[int], priority: int = PRIORITY,
+          timeout_s: float = 30.0) -> list[subprocess.Popen]:
     """One probe process per CPU, for ``duration_s`` (they stop by themselves), returned once each has set up (its
     imports and ``mlockall``, at its priority, would otherwise hold up what it is meant to watch); :func:`collect`
     reads them."""
