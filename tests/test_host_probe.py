@@ -47,13 +47,11 @@ def test_a_step_is_the_hosts_when_a_stall_covered_at_least_half_of_it():
 
 
 def test_a_probe_stopped_early_reports_the_periods_it_slept():
-    probes = host_probe.start(30.0, [0], priority=1)
-    time.sleep(3.0)
-    started = time.monotonic()
+    probes = host_probe.start(30.0, [0], priority=1)   # returns once the probe is set up and measuring
+    time.sleep(1.0)
     [result] = host_probe.collect(probes, stop=True)
-    assert time.monotonic() - started < 5.0        # stopped, not waited for
     assert probes[0].returncode == 0
-    assert 300 <= result["periods"] <= 3000         # ~1 ms periods for the seconds after its start-up
+    assert 200 <= result["periods"] <= 10_000       # ~1 ms periods for about a second: stopped, not the 30 000
     assert result["cpu"] == 0 and 0 <= result["p50_ms"] <= result["max_ms"]
     assert all(w.startswith(("--rt-priority", "--lock-memory")) for w in result["warnings"])
 

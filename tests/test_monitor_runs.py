@@ -419,13 +419,14 @@ def test_a_demand_that_waited_for_the_step_lock_says_how_long_and_who_held_it():
         with daemon._lock:
             step = threading.Thread(target=daemon.serve_demand, args=(packet, time.perf_counter(), lambda *_: None))
             step.start()
+            assert wait_until(lambda: daemon._waiting, 5.0)   # the demand waits for the lock from here
             time.sleep(0.05)
         step.join(5.0)
 
     holding_the_lock()
     [slowest] = daemon.timing()["slowest"]
     assert slowest["lock_held_by"] == f"{threading.current_thread().name}: holding_the_lock"
-    assert 40_000 <= slowest["lock_wait_us"] <= slowest["decode"] <= slowest["total_us"]
+    assert 45_000 <= slowest["lock_wait_us"] <= slowest["decode"] <= slowest["total_us"]
     assert daemon._lock.holder is None   # released
 
 
