@@ -76,6 +76,7 @@ class InTurn:
                 self._changed.notify_all()
 
     def wait_all_sent(self, timeout_s: float) -> bool:
+        """Whether every packet given a turn is out, waiting up to ``timeout_s`` for it."""
         with self._changed:
             return self._changed.wait_for(lambda: self._sent == self._given, timeout_s)
 
