@@ -26,9 +26,8 @@ Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configura
 "wire_overhead_p50_ms"}``; each flight's entry holds its percentiles, its counts (late and at which steps, lost,
 deadline misses, fallbacks), its slowest steps ([sequence, ms]), the allocator's stage percentiles and its own
 slowest steps (each with its stages, the time its thread was on a CPU, its wait for the step lock and who held
-it), the rehearsals, the host's steal share,
-the share of the CPUs' time the machine's other processes took, and with ``--probe-host`` the probe's CPUs and how
-many slow steps were at least half in one of its stalls.
+it), the rehearsals, the host's steal share, the share of the CPUs' time the machine's other processes took, and
+with ``--probe-host`` the probe's CPUs and how many slow steps were at least half in one of its stalls.
 """
 from __future__ import annotations
 
