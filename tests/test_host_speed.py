@@ -1,4 +1,5 @@
 """tools/host_speed.py: the speed of a thread that sleeps as the loop does, against a busy one."""
+import importlib.util
 import json
 import subprocess
 import sys
@@ -25,3 +26,13 @@ def test_the_probe_reports_both_speeds_and_their_ratio(tmp_path):
 def test_a_cpu_the_machine_lacks_is_a_clear_error():
     run = subprocess.run([sys.executable, str(TOOL), "--cpu", "4096"], capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "--cpu 4096" in run.stderr
+
+
+def test_the_bench_compares_the_real_time_step_with_the_lockstep_one():
+    spec = importlib.util.spec_from_file_location("bench_loop", ROOT / "tools" / "bench_loop.py")
+    bench_loop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_loop)
+    lockstep = {"allocator_stages_us": {"decode": {"p50_us": 60.0}, "allocate": {"p50_us": 190.0}}}
+    realtime = {"allocator_stages_us": {"decode": {"p50_us": 130.0}, "allocate": {"p50_us": 370.0}}}
+    assert bench_loop.stage_cost_ratio(lockstep, realtime) == 2.0
+    assert bench_loop.stage_cost_ratio({"allocator_stages_us": {}}, realtime) is None   # no timing answer

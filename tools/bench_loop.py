@@ -27,7 +27,10 @@ Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configura
 deadline misses, fallbacks), its slowest steps ([sequence, ms]), the allocator's stage percentiles and its own
 slowest steps (each with its stages, the time its thread was on a CPU, its wait for the step lock and who held
 it), the rehearsals, the host's steal share, the share of the CPUs' time the machine's other processes took, and
-with ``--probe-host`` the probe's CPUs and how many slow steps were at least half in one of its stalls.
+with ``--probe-host`` the probe's CPUs and how many slow steps were at least half in one of its stalls. Each
+configuration's ``realtime_over_lockstep_cost`` is the allocator's step in the real-time flight over the lockstep one
+(its stages' p50s added): the same code, slower where the machine runs a thread that sleeps slower
+(``tools/host_speed.py``).
 """
 from __future__ import annotations
 
@@ -247,7 +250,17 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
             process.wait(10)
         if rt_priority is not None:   # back to normal for what follows in this process
             realtime.normal_priority()
+    report["realtime_over_lockstep_cost"] = stage_cost_ratio(report["lockstep"], report["realtime"])
     return report
+
+
+def stage_cost_ratio(lockstep: dict, realtime_flight: dict) -> float | None:
+    """The allocator's step (its stages' p50s added) in the real-time flight over the lockstep one: the same code
+    on the same demands, once back to back and once after a 20 ms sleep each (``tools/host_speed.py`` measures the
+    machine's part of it). None without the stages of both."""
+    costs = [sum(stage["p50_us"] for stage in flight["allocator_stages_us"].values())
+             for flight in (lockstep, realtime_flight)]
+    return costs[1] / costs[0] if all(costs) else None
 
 
 def _row(name: str, r: dict) -> str:
@@ -272,7 +285,9 @@ def print_report(report: dict) -> None:
                 print(f"{'':<32} allocator p50/p99 us: " + ", ".join(
                     f"{k} {v['p50_us']:.0f}/{v['p99_us']:.0f}" for k, v in stages.items())
                       + f"; simulator encode {r['simulator_stages_ms']['encode']['p50_ms'] * 1e3:.0f} us, "
-                      f"wake {r['simulator_stages_ms']['wake']['p50_ms'] * 1e3:.0f} us")
+                      f"wake {r['simulator_stages_ms']['wake']['p50_ms'] * 1e3:.0f} us"
+                      + (f"; {c['realtime_over_lockstep_cost']:.2f}x the lockstep step"
+                         if clock == "realtime" and c.get("realtime_over_lockstep_cost") else ""))
             print(f"{'':<32} slowest ms: " + ", ".join(
                 f"{ms:.1f} (step {k}{', half in a host stall' if stalled else ''})" for (k, ms), stalled in zip(
                     r["slowest_steps"], r.get("host_probe", {}).get("slowest_half_stalled", [False] * SLOWEST_KEPT)))
