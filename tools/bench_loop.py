@@ -27,7 +27,8 @@ Prints p50/p99/p99.9/max; ``--json FILE`` writes ``{"options": {...}, "configura
 deadline misses, fallbacks), its slowest steps ([sequence, ms]), the allocator's stage percentiles and its own
 slowest steps (each with its stages, the time its thread was on a CPU, its wait for the step lock and who held
 it), the rehearsals, the host's steal share, the share of the CPUs' time the machine's other processes took, and
-with ``--probe-host`` the probe's CPUs and how many slow steps were at least half in one of its stalls. Each
+with ``--probe-host`` the probe's CPUs and how many slow steps were at least half in one of its stalls (and each
+configuration's ``host_speed``, measured before it starts: ``tools/host_speed.py``). Each
 configuration's ``realtime_over_lockstep_cost`` is the allocator's step in the real-time flight over the lockstep one
 (its stages' p50s added): the same code, slower where the machine runs a thread that sleeps slower
 (``tools/host_speed.py``).
@@ -48,6 +49,7 @@ sys.path.insert(0, str(ROOT / "tools"))
 
 import mpca.schemas  # noqa: E402,F401  (first: one BLAS thread, before numpy loads)
 import host_probe  # noqa: E402
+import host_speed  # noqa: E402
 import numpy as np  # noqa: E402
 from mpca.schemas import keys  # noqa: E402
 from mpca.service import realtime  # noqa: E402
@@ -228,9 +230,11 @@ def configuration(args, scenario, vehicle, load: int, rt_priority) -> dict:
     actuators = f"{vehicle.surfaces[0].zeta:g},{groups['wing']:g},{groups['tail']:g},{groups['body']:g}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     bench_s = args.lockstep_duration + args.realtime_duration + 60.0
+    report = {"load": load, "rt_priority": rt_priority}
+    if args.probe_host:   # before anything of the configuration runs: the machine's own speed after a sleep
+        report["host_speed"] = host_speed.measure()
     burners = start_burners(load, bench_s, own_sessions=not args.one_session)
     daemon = subprocess.Popen(allocator_command(endpoint, actuators, rt_priority, args), cwd=ROOT)
-    report = {"load": load, "rt_priority": rt_priority}
     try:
         # as mpca-sim does in every configuration (the switch interval; the options asked for)
         report["warnings"] = realtime.apply(argparse.Namespace(
@@ -296,6 +300,10 @@ def print_report(report: dict) -> None:
                       f"lock {a['lock_wait_us'] / 1e3:.1f}"
                       + (f" held by {a['lock_held_by']})" if a["lock_wait_us"] >= 1e3 else ")")
                       for a in r["allocator_slowest"][:3]))
+            speed = c.get("host_speed")
+            if speed and clock == "lockstep":
+                print(f"{'':<32} host speed before: {speed['after_sleep_us_per_chunk']:.1f} us per piece after a 20 ms "
+                      f"sleep, {speed['busy_us_per_chunk']:.1f} busy ({speed['slowdown_after_sleep']:.2f}x)")
             probe = r.get("host_probe")
             if probe:
                 print(f"{'':<32} host probe: " + ", ".join(
@@ -335,7 +343,8 @@ def main(argv=None) -> int:
     parser.add_argument("--probe-host", action="store_true",
                         help="beside each flight, a 1 ms sleeper on each CPU under SCHED_FIFO 90 "
                              "(tools/host_probe.py): the machine's own stalls, and how many of the flight's slow steps "
-                             "were at least half in one")
+                             "were at least half in one; before each configuration, the machine's speed after a "
+                             "sleep against a busy thread (tools/host_speed.py, about 6 s)")
     parser.add_argument("--matrix", action="store_true", help="the three configurations " + str(MATRIX))
     parser.add_argument("--zenoh-config", metavar="FILE", type=Path, default=None,
                         help="Zenoh configuration file (JSON5) of both sessions (default: none)")
