@@ -302,7 +302,7 @@ def print_report(report: dict) -> None:
                       for a in r["allocator_slowest"][:3]))
             speed = c.get("host_speed")
             if speed and clock == "lockstep":
-                print(f"{'':<32} host speed before: {speed['after_sleep_us_per_chunk']:.1f} us per piece after a 20 ms "
+                print(f"{'':<32} host speed before: {speed['after_sleep_us_per_chunk']:.1f} us per chunk after a 20 ms "
                       f"sleep, {speed['busy_us_per_chunk']:.1f} busy ({speed['slowdown_after_sleep']:.2f}x)")
             probe = r.get("host_probe")
             if probe:
