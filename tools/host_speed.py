@@ -1,7 +1,7 @@
 """How fast the machine runs a thread that sleeps as the loop does, against one that has been busy: a speed probe.
 
 A fixed piece of pure-Python work (``CHUNK_ADDS`` additions, a few microseconds, in the first-level caches after its
-first run) is timed in two ways on one pinned thread: right after each sleep of one loop period (20 ms asleep, then
+first run) is timed in two ways on one thread (pinned with ``--cpu``): right after each sleep of one loop period (20 ms asleep, then
 ``--work-ms`` of chunks, as a 50 Hz step does), and on a thread kept busy for ``--busy-s`` without a sleep (its
 second half is reported, the time it first came within 10 % of that speed too). Nothing of the product runs in it.
 
@@ -44,10 +44,13 @@ def after_sleep(periods: int, work_s: float, sleep_s: float = PERIOD_S) -> np.nd
         time.sleep(sleep_s)
         count, start = 0, time.perf_counter()
         end = start + work_s
-        while time.perf_counter() < end:
+        while True:   # at least one chunk, however late the thread runs
             chunk()
             count += 1
-        speeds[k] = (time.perf_counter() - start) / count * 1e6
+            now = time.perf_counter()
+            if now >= end:
+                break
+        speeds[k] = (now - start) / count * 1e6
     return speeds
 
 
