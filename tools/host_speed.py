@@ -74,7 +74,8 @@ def measure(periods: int = 150, work_s: float = 1e-3, busy_s: float = 3.0) -> di
     sleeping = after_sleep(periods, work_s)
     time.sleep(0.3)
     starts, speeds = busy(busy_s)
-    settled = float(np.median(speeds[starts >= busy_s / 2])) if (starts >= busy_s / 2).any() else float(speeds[-1])
+    second_half = speeds[starts >= busy_s / 2]
+    settled = float(np.median(second_half)) if second_half.size else float(speeds[-1])
     near = np.flatnonzero(speeds <= NEAR * settled)
     return {"after_sleep_us_per_chunk": float(np.median(sleeping)),
             "after_sleep_p90_us_per_chunk": float(np.percentile(sleeping, 90)),
